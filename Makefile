@@ -1,0 +1,46 @@
+# mjx_loco: every target creates .venv and installs on first use.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-test
+
+# Overridable knobs, e.g. `make train-vae PRESET=paper LATENT=16 RUN=runs/vae16`
+PRESET ?= default
+LATENT ?=
+RUN    ?=
+ARGS   ?=
+
+.PHONY: install test train-vae ablate-vae bench bench-qp bench-vae clean help
+
+help:
+	@echo "make test | train-vae [PRESET=default|smoke|paper] [LATENT=m] [RUN=dir] | ablate-vae | bench-qp | bench-vae"
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $@
+
+install: $(STAMP)
+
+# pytest exits 5 when it collects nothing: that is not a failure of the code.
+test: $(STAMP)
+	@set +e; $(PY) -m pytest $(ARGS); rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+
+train-vae: $(STAMP)
+	$(PY) -m mjx_loco.vae.main --preset $(PRESET) $(if $(LATENT),--latent $(LATENT)) $(if $(RUN),--run $(RUN)) $(ARGS)
+
+ablate-vae: $(STAMP)
+	$(PY) -m mjx_loco.vae.ablation --preset $(PRESET) $(if $(RUN),--run $(RUN)) $(ARGS)
+
+bench-qp: $(STAMP)
+	$(PY) -m mjx_loco.bench.qp $(ARGS)
+
+bench-vae: $(STAMP)
+	$(PY) -m mjx_loco.bench.vae $(ARGS)
+
+bench: bench-qp bench-vae
+
+clean:
+	rm -rf runs/smoke* .pytest_cache
