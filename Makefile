@@ -4,6 +4,12 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-test
+# On a host whose python already has the stack (e.g. the offline CUDA box, see
+# README "Running on a GPU"), `make ... SYSTEM_PYTHON=1` skips the venv.
+ifdef SYSTEM_PYTHON
+PY     := python3
+STAMP  :=
+endif
 
 # Overridable knobs, e.g. `make train-vae PRESET=paper LATENT=16 RUN=runs/vae16`
 PRESET ?= default
