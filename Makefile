@@ -17,7 +17,7 @@ LATENT ?=
 RUN    ?=
 ARGS   ?=
 
-.PHONY: install test train-vae ablate-vae bench bench-qp bench-vae clean help
+.PHONY: install test train-vae ablate-vae bench bench-qp bench-vae clean help walk-demo video bench-env
 
 help:
 	@echo "make test | train-vae [PRESET=default|smoke|paper] [LATENT=m] [RUN=dir] | ablate-vae | bench-qp | bench-vae"
@@ -50,3 +50,19 @@ bench: bench-qp bench-vae
 
 clean:
 	rm -rf runs/smoke* .pytest_cache
+
+# ---- env / walking / rendering targets (env developer; appended, see docs/HELPERS.md) ----
+# make walk-demo [PRESET=smoke|full] [RUN=dir]   (PRESET's global default maps to smoke)
+walk-demo: $(STAMP)
+	$(PY) -m mjx_loco.walk_demo --preset $(if $(filter default,$(PRESET)),smoke,$(PRESET)) $(if $(RUN),--run $(RUN)) $(ARGS)
+
+# make video [RUN=dir] [ARGS="--family hills"]: MP4 + docs/walk_strip.png. MUJOCO_GL=egl on a GPU host;
+# otherwise OSMesa, installing Debian's libosmesa6 when it is missing.
+video: $(STAMP)
+	@if [ "$${MUJOCO_GL:-osmesa}" = osmesa ] && ! dpkg -s libosmesa6 >/dev/null 2>&1; then \
+		apt-get update && apt-get install -y libosmesa6; fi
+	MUJOCO_GL=$${MUJOCO_GL:-osmesa} $(PY) -m mjx_loco.video --force --strip docs/walk_strip.png $(if $(RUN),--out $(RUN)) $(ARGS)
+
+# make bench-env [ARGS="--quick"]: controlled env vs bare MJX physics at 1024/4096/8192 envs
+bench-env: $(STAMP)
+	$(PY) -m mjx_loco.bench.env $(ARGS)

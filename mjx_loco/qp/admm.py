@@ -1,0 +1,567 @@
+"""Batched, fixed-iteration, OSQP-style ADMM for small dense QPs (the TSID solver).
+
+Problem (OSQP form, Stellato et al. 2020, eq. (1)), for every QP of a batch:
+
+    minimise   1/2 x^T P x + q^T x
+    subject to l <= A x <= u
+
+Shapes: P (..., n, n), q (..., n), A (..., m, n), l and u (..., m); the leading
+axes are batch axes (broadcast against each other). Bounds may be +-inf; a row
+with l == u is an equality.
+
+Algorithm: OSQP's ADMM (Stellato et al. 2020, Algorithm 1) with ρ per row
+(equality rows ρ_eq = 1e3·ρ, free rows RHO_MIN) and over-relaxation α. In its
+*condensed* form: because the x-update is linear in (z, y),
+
+    x̃  = K^-1 (-q + A^T (ρ∘z - y)),          K = P + σI + A^T diag(ρ) A
+    z̃  = A x̃ = S (ρ∘z - y) + c,              S = A K^-1 A^T,  c = -A K^-1 q
+    v   = α z̃ + (1-α) z
+    z⁺  = Π_[l,u](v + y/ρ)
+    y⁺  = y + ρ∘(v - z⁺)
+
+so one iteration is a single m×m matvec plus elementwise work. K is factored
+once per QP (and once more at each ρ update); S and c are formed once. The
+σ·x term of OSQP's x-update is dropped: this is exactly OSQP with σ' = 0 on the
+strongly convex QP P' = P + σI (σ = 1e-6 in scaled units), so the fixed point is
+the solution of that QP; the bias is O(σ·|x|), far below float32 ADMM accuracy.
+
+Also as OSQP: modified Ruiz equilibration of the KKT matrix plus cost scaling
+(`scaling` iterations), and optional ρ adaptation at fixed iterations
+(`rho_updates`; OSQP's rule ρ ← ρ·sqrt(r_prim_rel / r_dual_rel)), which keeps
+every shape static so the whole solve is one jit-able, vmap-free batched program.
+
+Robustness: inputs are sanitised (non-finite P, q, A entries -> 0; NaN bounds ->
+free), bounds are clipped to ±`inf_bound`, a failed factorisation is replaced by
+a diagonal one, and outputs are made finite. Each case sets a bit in
+`QPSolution.flags`; nothing returned is ever NaN or inf.
+
+All matrix products use precision=HIGHEST: JAX's default float32 matmul on NVIDIA
+GPUs is TF32, which destroys ADMM accuracy (see shared/notes/platform.md).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_loco.common import UsageError
+
+HIGHEST = jax.lax.Precision.HIGHEST
+
+# OSQP constants (osqp/include/constants.h)
+RHO_MIN = 1e-6          # ρ of free rows (both bounds infinite)
+RHO_MAX = 1e6
+RHO_TOL = 1e-4          # u - l below this (scaled) => equality row
+MIN_SCALING = 1e-4
+MAX_SCALING = 1e4
+DIVISION_TOL = 1e-30
+
+# Bits of QPSolution.flags
+FLAG_NONFINITE_INPUT = 1     # NaN/inf in P, q or A, or NaN in l/u: replaced (entries -> 0, NaN bound -> free)
+FLAG_BOUNDS_INVERTED = 2     # some row has l > u: the QP is infeasible by its bounds alone
+FLAG_FACTOR_FAILED = 4       # K was not numerically positive definite (non-convex P, overflow): replaced
+FLAG_NONFINITE_OUTPUT = 8    # an iterate overflowed; returned values were zeroed / clipped
+FLAG_NOT_CONVERGED = 16      # residuals above eps_abs + eps_rel * scale (OSQP's termination test)
+FLAG_PRIMAL_INFEASIBLE = 32  # the last y step is a primal infeasibility certificate (OSQP's test)
+FLAG_POLISHED = 64           # informational: the polished solution was accepted (settings.polish_rounds > 0)
+# Flags that mean "x is not a solution of the QP that was asked".
+FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
+                | FLAG_NONFINITE_OUTPUT | FLAG_PRIMAL_INFEASIBLE)
+
+
+@dataclasses.dataclass(frozen=True)
+class QPSettings:
+    """Solver settings. Hashable: `solve` treats them as static (one compile per settings).
+
+    Defaults meet the cold-start accuracy target on the TSID-shaped test QPs in float32
+    (see `mjx_loco/qp/README`-style numbers in the module docstring of bench/qp.py).
+    """
+    iters: int = 200                 # total ADMM iterations (fixed; no early exit)
+    rho: float = 0.1                 # initial ρ of inequality rows (scaled problem); OSQP default
+    sigma: float = 1e-6              # proximal regularisation of K (scaled problem); OSQP default
+    alpha: float = 1.6               # over-relaxation; OSQP default
+    rho_eq_scale: float = 1e3        # ρ_eq = rho_eq_scale·ρ on equality rows; OSQP's RHO_EQ_OVER_RHO_INEQ
+    rho_min: float = RHO_MIN         # ρ of free rows
+    scaling: int = 10                # Ruiz equilibration iterations (0 = off); OSQP default 10
+    rho_updates: Tuple[int, ...] = (50,)  # iterations after which ρ is re-estimated (each refactors K)
+    eps_abs: float = 1e-3            # only for FLAG_NOT_CONVERGED (OSQP defaults)
+    eps_rel: float = 1e-3
+    eps_prim_inf: float = 1e-4       # only for FLAG_PRIMAL_INFEASIBLE (OSQP default)
+    inf_bound: float = 1e20          # |bound| >= this is infinite; all bounds are clipped to it
+    polish_rounds: int = 3           # polishing solves (one (n+m)² KKT LU each; 0 = off), see _polish
+    polish_delta: float = 1e-6       # KKT regularisation δ of polishing (scaled problem); OSQP default
+    polish_refine: int = 3           # iterative-refinement steps of polishing; OSQP default
+    unroll: int = 1                  # lax.fori_loop unroll factor (speed only)
+    matvec: str = "einsum"           # "einsum" (batched dot) or "reduce" (multiply + sum); speed only
+    impl: str = "xla"                # "xla"; "pallas" runs the iteration loop in a fused kernel (GPU)
+
+    @staticmethod
+    def warm(iters: int = 25, **kw) -> "QPSettings":
+        """The controller's warm-start setting: few iterations, no ρ update.
+
+        Pass the previous QPSolution as `warm=`: its (z, y) and its adapted ρ are
+        reused, so no ρ re-estimation is needed.
+        """
+        kw.setdefault("rho_updates", ())
+        return QPSettings(iters=iters, **kw)
+
+    def validate(self) -> "QPSettings":
+        def bad(msg):
+            raise UsageError(msg)
+        if not (isinstance(self.iters, int) and self.iters >= 0):
+            bad(f"QPSettings.iters={self.iters!r}; must be an int >= 0")
+        if not self.rho > 0:
+            bad(f"QPSettings.rho={self.rho!r}; must be > 0")
+        if not self.sigma > 0:
+            bad(f"QPSettings.sigma={self.sigma!r}; must be > 0")
+        if not 0 < self.alpha < 2:
+            bad(f"QPSettings.alpha={self.alpha!r}; must be in (0, 2)")
+        if not (isinstance(self.scaling, int) and self.scaling >= 0):
+            bad(f"QPSettings.scaling={self.scaling!r}; must be an int >= 0")
+        if any((not isinstance(k, int)) or k <= 0 for k in self.rho_updates) or \
+                list(self.rho_updates) != sorted(set(self.rho_updates)):
+            bad(f"QPSettings.rho_updates={self.rho_updates!r}; must be increasing positive ints")
+        if not (isinstance(self.polish_rounds, int) and self.polish_rounds >= 0):
+            bad(f"QPSettings.polish_rounds={self.polish_rounds!r}; must be an int >= 0")
+        if not (isinstance(self.polish_refine, int) and self.polish_refine >= 0):
+            bad(f"QPSettings.polish_refine={self.polish_refine!r}; must be an int >= 0")
+        if self.matvec not in ("einsum", "reduce"):
+            bad(f"QPSettings.matvec={self.matvec!r}; allowed: einsum, reduce")
+        if self.impl not in ("xla", "pallas"):
+            bad(f"QPSettings.impl={self.impl!r}; allowed: xla, pallas")
+        if not (isinstance(self.unroll, int) and self.unroll >= 1):
+            bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
+        return self
+
+
+@struct.dataclass
+class QPWarmStart:
+    """Warm start: primal x (..., n), slack z (..., m), dual y (..., m), optional ρ (...,).
+
+    Only (z, y) and ρ drive the condensed iteration; x is accepted for symmetry with
+    OSQP and ignored. A QPSolution works as a warm start too (it has the same fields).
+    """
+    x: Any = None
+    z: Any = None
+    y: Any = None
+    rho: Any = None
+
+
+@struct.dataclass
+class QPSolution:
+    """Result of `solve`; every field is finite.
+
+    x (..., n)       primal solution: the x-update at the final (z, y)
+    z (..., m)       slack, z in [l, u]
+    y (..., m)       dual (OSQP sign: P x + q + A^T y = 0; y > 0 on active upper bounds)
+    prim_res (...)   ||A x - z||_inf (unscaled, as OSQP)
+    dual_res (...)   ||P x + q + A^T y||_inf (unscaled, as OSQP)
+    rho (...)        the inequality-row ρ of the last phase (scaled problem); pass the
+                     solution as `warm=` to reuse it
+    flags (...)      int32 bitmask of FLAG_* (0 = clean and converged)
+    ok (...)         bool: no FLAGS_FAILED bit set (x is a finite answer to the QP asked;
+                     it may still be inaccurate: see `converged`)
+    converged (...)  bool: ok and OSQP's termination test at eps_abs / eps_rel passes
+    iters (...)      int32: ADMM iterations run (== settings.iters)
+    """
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    prim_res: jax.Array
+    dual_res: jax.Array
+    rho: jax.Array
+    flags: jax.Array
+    ok: jax.Array
+    converged: jax.Array
+    iters: jax.Array
+
+
+def _mv(M, v):
+    """Batched matvec M (B, r, c) @ v (B, c) -> (B, r) at full float32 precision."""
+    return jnp.einsum("bij,bj->bi", M, v, precision=HIGHEST)
+
+
+def _mtv(M, v):
+    """Batched M^T v: M (B, r, c), v (B, r) -> (B, c)."""
+    return jnp.einsum("bij,bi->bj", M, v, precision=HIGHEST)
+
+
+def _amax(x, axis=-1):
+    return jnp.max(jnp.abs(x), axis=axis)
+
+
+def _limit(v):
+    # OSQP limit_scaling: tiny norms -> 1 (leave the row/column alone), huge ones capped.
+    return jnp.where(v < MIN_SCALING, 1.0, jnp.minimum(v, MAX_SCALING))
+
+
+def _ruiz(P, q, A, iters):
+    """Modified Ruiz equilibration of KKT = [[P, A^T], [A, 0]] plus cost scaling (OSQP scale_data).
+
+    Returns scaled (P, q, A) and D (B, n), E (B, m), c (B,) with
+    P̄ = c·D P D, q̄ = c·D q, Ā = E A D.
+    """
+    B, n = q.shape
+    m = A.shape[1]
+    D = jnp.ones((B, n), q.dtype)
+    E = jnp.ones((B, m), q.dtype)
+    c = jnp.ones((B,), q.dtype)
+    for _ in range(iters):
+        # ∞-norms of the KKT columns: first n are [P; A] columns, last m are A rows.
+        dcol = jnp.maximum(_amax(P, -2), _amax(A, -2))
+        erow = _amax(A, -1)
+        Dt = 1.0 / jnp.sqrt(_limit(dcol))
+        Et = 1.0 / jnp.sqrt(_limit(erow))
+        P = P * Dt[:, :, None] * Dt[:, None, :]
+        A = A * Et[:, :, None] * Dt[:, None, :]
+        q = q * Dt
+        D, E = D * Dt, E * Et
+        # cost scaling: 1 / max(mean col-norm of P, ||q||_inf)
+        ct = jnp.maximum(_limit(jnp.mean(_amax(P, -2), axis=-1)), _limit(_amax(q)))
+        ct = 1.0 / _limit(ct)
+        P = P * ct[:, None, None]
+        q = q * ct[:, None]
+        c = c * ct
+    return P, q, A, D, E, c
+
+
+class _Factor(struct.PyTreeNode):
+    S: jax.Array      # (B, m, m)  A K^-1 A^T
+    cvec: jax.Array   # (B, m)     -A K^-1 q
+    L: jax.Array      # (B, n, n)  chol(K)
+    Bt: jax.Array     # (B, n, m)  L^-1 A^T
+    b: jax.Array      # (B, n)     L^-1 q
+    bad: jax.Array    # (B,)       factorisation failed
+
+
+def _factor(P, q, A, rho_vec, sigma):
+    """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -S-style term."""
+    n = q.shape[-1]
+    eye = jnp.eye(n, dtype=q.dtype)
+    K = P + sigma * eye + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
+    L = jnp.linalg.cholesky(K)
+    bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
+    # Replace a failed factor by the Cholesky factor of diag(K) (regularised): keeps the
+    # iteration finite; the QP is flagged.
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sigma))
+    dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
+    L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
+    rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), q[:, :, None]], axis=-1)  # (B, n, m+1)
+    W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
+    Bt, b = W[..., :-1], W[..., -1]
+    S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
+    cvec = -_mtv(Bt, b)
+    return _Factor(S=S, cvec=cvec, L=L, Bt=Bt, b=b, bad=bad)
+
+
+def _x_from_w(F: _Factor, w):
+    """x̃ = K^-1 (A^T w - q) = L^-T (Bt w - b)."""
+    r = _mv(F.Bt, w) - F.b
+    return jax.scipy.linalg.solve_triangular(F.L, r[..., None], lower=True, trans="T")[..., 0]
+
+
+def _rho_vector(rho, is_eq, is_free, settings):
+    """Per-row ρ (B, m) from the per-QP scalar ρ (B,), as OSQP's set_rho_vec."""
+    r = jnp.broadcast_to(rho[:, None], is_eq.shape)
+    r = jnp.where(is_eq, settings.rho_eq_scale * r, r)
+    return jnp.where(is_free, jnp.asarray(settings.rho_min, r.dtype), r)
+
+
+def _admm_loop(F: _Factor, z, y, rho_vec, l, u, iters, settings, y_prev):
+    """`iters` condensed ADMM iterations on (z, y). Returns (z, y, y_prev)."""
+    alpha = settings.alpha
+    inv_rho = 1.0 / rho_vec
+    S, cvec = F.S, F.cvec
+
+    if settings.matvec == "reduce":
+        def matvec(w):
+            return jnp.sum(S * w[:, None, :], axis=-1)
+    else:
+        def matvec(w):
+            return _mv(S, w)
+
+    def body(_, carry):
+        z, y, _yp = carry
+        zt = matvec(rho_vec * z - y) + cvec
+        v = alpha * zt + (1.0 - alpha) * z
+        zn = jnp.clip(v + inv_rho * y, l, u)
+        yn = y + rho_vec * (v - zn)
+        return zn, yn, y
+
+    if iters == 0:
+        return z, y, y_prev
+    return jax.lax.fori_loop(0, iters, body, (z, y, y_prev), unroll=min(settings.unroll, iters))
+
+
+def _pallas_loop(F, z, y, rho_vec, l, u, iters, settings, y_prev):
+    from mjx_loco.qp import pallas_kernel  # local: pallas import is optional
+
+    return pallas_kernel.admm_loop(F.S, F.cvec, z, y, rho_vec, l, u, iters=iters, alpha=settings.alpha)
+
+
+def _solve_flat(P, q, A, l, u, wz, wy, wrho, settings: QPSettings):
+    """The solver on flat batches: P (B,n,n), q (B,n), A (B,m,n), l/u (B,m)."""
+    dtype = q.dtype
+    big = jnp.asarray(settings.inf_bound, dtype)
+    flags = jnp.zeros(q.shape[:1], jnp.int32)
+
+    # --- sanitise inputs -------------------------------------------------------------
+    fin_in = (jnp.all(jnp.isfinite(P), axis=(-2, -1)) & jnp.all(jnp.isfinite(q), -1)
+              & jnp.all(jnp.isfinite(A), axis=(-2, -1)) & ~jnp.any(jnp.isnan(l), -1)
+              & ~jnp.any(jnp.isnan(u), -1))
+    flags = flags | jnp.where(fin_in, 0, FLAG_NONFINITE_INPUT)
+    P = jnp.where(jnp.isfinite(P), P, 0.0)
+    P = 0.5 * (P + jnp.swapaxes(P, -1, -2))
+    q = jnp.where(jnp.isfinite(q), q, 0.0)
+    A = jnp.where(jnp.isfinite(A), A, 0.0)
+    l = jnp.where(jnp.isnan(l), -big, l)
+    u = jnp.where(jnp.isnan(u), big, u)
+    flags = flags | jnp.where(jnp.any(l > u, -1), FLAG_BOUNDS_INVERTED, 0)
+    lo_inf = l <= -big
+    hi_inf = u >= big
+    l = jnp.clip(l, -big, big)
+    u = jnp.clip(u, -big, big)
+    P0, q0, A0 = P, q, A   # unscaled (sanitised) data for the residuals
+
+    # --- scaling ---------------------------------------------------------------------
+    Ps, qs, As, D, E, cs = _ruiz(P, q, A, settings.scaling)
+    ls = jnp.where(lo_inf, -big, jnp.clip(E * l, -big, big))
+    us = jnp.where(hi_inf, big, jnp.clip(E * u, -big, big))
+    is_free = lo_inf & hi_inf
+    is_eq = (us - ls < RHO_TOL) & ~is_free
+
+    # --- initial iterate (scaled) ----------------------------------------------------
+    B, m = ls.shape
+    if wz is None:
+        z = jnp.zeros((B, m), dtype)
+        y = jnp.zeros((B, m), dtype)
+    else:
+        z = jnp.where(jnp.isfinite(wz), wz, 0.0) * E
+        y = jnp.where(jnp.isfinite(wy), wy, 0.0) * cs[:, None] / E
+    z = jnp.clip(z, ls, us)
+    rho = jnp.full((B,), settings.rho, dtype)
+    if wrho is not None:
+        rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
+        rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
+
+    loop = _pallas_loop if settings.impl == "pallas" else _admm_loop
+
+    # --- ADMM phases separated by ρ updates ------------------------------------------
+    bounds = [k for k in settings.rho_updates if k < settings.iters]
+    phases = [b - a for a, b in zip([0] + bounds, bounds + [settings.iters])]
+    y_prev = y
+    fbad = jnp.zeros((B,), bool)
+    for i, n_it in enumerate(phases):
+        rho_vec = _rho_vector(rho, is_eq, is_free, settings)
+        F = _factor(Ps, qs, As, rho_vec, settings.sigma)
+        fbad = fbad | F.bad
+        z, y, y_prev = loop(F, z, y, rho_vec, ls, us, n_it, settings, y_prev)
+        if i < len(phases) - 1:
+            rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
+    if not phases:  # iters == 0
+        rho_vec = _rho_vector(rho, is_eq, is_free, settings)
+        F = _factor(Ps, qs, As, rho_vec, settings.sigma)
+        fbad = F.bad
+    flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
+
+    xs = _x_from_w(F, rho_vec * z - y)
+    # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) ---
+    dy = y - y_prev
+    ndy = _amax(dy)
+    dyn = dy / jnp.maximum(ndy, DIVISION_TOL)[:, None]
+    Atdy = _amax(jnp.einsum("bij,bi->bj", As, dyn, precision=HIGHEST) / D)  # unscale columns
+    sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, jnp.inf, 0.0), us * jnp.maximum(dyn, 0.0))
+                  + jnp.where(lo_inf, jnp.where(dyn < 0, jnp.inf, 0.0), ls * jnp.minimum(dyn, 0.0)), -1)
+    pinf = (ndy > 1e-6) & (Atdy < settings.eps_prim_inf) & (sup < -settings.eps_prim_inf)
+    flags = flags | jnp.where(pinf, FLAG_PRIMAL_INFEASIBLE, 0)
+
+    # --- unscale, make finite, residuals ---------------------------------------------
+    def finish(xs, zs, ys):
+        x = D * xs
+        z = zs / E
+        y = E * ys / cs[:, None]
+        fin = (jnp.all(jnp.isfinite(x), -1) & jnp.all(jnp.isfinite(z), -1) & jnp.all(jnp.isfinite(y), -1))
+        x = jnp.clip(jnp.where(jnp.isfinite(x), x, 0.0), -big, big)
+        z = jnp.clip(jnp.where(jnp.isfinite(z), z, 0.0), l, u)
+        y = jnp.clip(jnp.where(jnp.isfinite(y), y, 0.0), -big, big)
+        Ax = _mv(A0, x)
+        Px = _mv(P0, x)
+        Aty = _mtv(A0, y)
+        prim = _amax(Ax - z)
+        dual = _amax(Px + q0 + Aty)
+        # residuals can overflow for garbage input; keep them finite
+        prim = jnp.where(jnp.isfinite(prim), prim, big)
+        dual = jnp.where(jnp.isfinite(dual), dual, big)
+        eps_p = settings.eps_abs + settings.eps_rel * jnp.maximum(_amax(Ax), _amax(z))
+        eps_d = settings.eps_abs + settings.eps_rel * jnp.maximum(jnp.maximum(_amax(Px), _amax(Aty)), _amax(q0))
+        return x, z, y, prim, dual, eps_p, eps_d, fin
+
+    # jaxlib's CPU LAPACK kernels (getrf, trsm, potrf) each wait on the shared intra-op pool;
+    # two running concurrently on a 2-core host deadlock (seen with jaxlib 0.10.2). Make the
+    # polishing LU depend on the triangular solve above so that they never run side by side.
+    xs, Ps, qs, As = jax.lax.optimization_barrier((xs, Ps, qs, As))
+    zs_admm, ys_admm = z, y
+    x, z, y, prim, dual, eps_p, eps_d, fin_out = finish(xs, z, y)
+    ok_dummy = jnp.zeros(q.shape[:1], bool)
+    if settings.polish_rounds:
+        # Polishing rounds: the first guesses the active set from ADMM's (z, y) as OSQP does;
+        # each further round updates it from the last polished point by the primal-dual
+        # active-set rule (add violated rows, drop rows whose multiplier has the wrong sign).
+        # A round's point is kept if its signs are consistent and its residuals (relative to
+        # OSQP's tolerances) beat the best so far -- OSQP keeps a polished point only if better.
+        lower = ((zs_admm - ls) < -ys_admm) & ~is_free
+        upper = ((us - zs_admm) < ys_admm) & ~lower & ~is_free
+        xc, yc = xs, ys_admm
+        score = jnp.maximum(prim / eps_p, dual / eps_d)
+        polished = jnp.zeros_like(ok_dummy)
+        for _ in range(settings.polish_rounds):
+            xp, yp, sign_ok = _polish(Ps, qs, As, ls, us, is_eq, lower, upper, xc, yc, settings.polish_delta,
+                                      settings.polish_refine)
+            Axp = _mv(As, xp)
+            zp = jnp.clip(Axp, ls, us)
+            px, pz, py, pprim, pdual, peps_p, peps_d, pfin = finish(xp, zp, yp)
+            pscore = jnp.maximum(pprim / peps_p, pdual / peps_d)
+            take = sign_ok & pfin & (pscore <= score)
+            sel = lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+            x, z, y, prim, dual, eps_p, eps_d, score = (sel(a, b) for a, b in zip(
+                (px, pz, py, pprim, pdual, peps_p, peps_d, pscore), (x, z, y, prim, dual, eps_p, eps_d, score)))
+            polished = polished | take
+            # primal-dual active-set update (Hintermüller, Ito & Kunisch 2002), scaled data
+            upper = (yp + (Axp - us) > 0) & ~is_free & ~is_eq
+            lower = (yp + (Axp - ls) < 0) & ~is_free & ~is_eq & ~upper
+            xc, yc = xp, yp
+        flags = flags | jnp.where(polished, FLAG_POLISHED, 0)
+    flags = flags | jnp.where(fin_out, 0, FLAG_NONFINITE_OUTPUT)
+    conv = (prim <= eps_p) & (dual <= eps_d)
+    flags = flags | jnp.where(conv, 0, FLAG_NOT_CONVERGED)
+    ok = (flags & FLAGS_FAILED) == 0
+    return QPSolution(x=x, z=z, y=y, prim_res=prim, dual_res=dual, rho=rho, flags=flags, ok=ok,
+                      converged=ok & conv, iters=jnp.full(q.shape[:1], settings.iters, jnp.int32))
+
+
+def _polish(P, q, A, l, u, is_eq, lower, upper, x, y, delta, refine):
+    """One polishing solve (OSQP, Stellato et al. 2020, section 4.2), batched and static-shaped.
+
+    Solves the equality-constrained QP on the active set (lower | upper | is_eq) through the
+    regularised KKT system [[P + δI, A_aᵀ], [A_a, -δI]], with `refine` steps of iterative
+    refinement against the unregularised one. Inactive rows keep their place as trivial rows
+    (y_i = 0), so every QP of the batch has the same (n+m)-square system. The first solve is
+    proximal around (x, y): refinement never moves the part of y in the null space of A_aᵀ
+    (degenerate active sets: rank-deficient contact rows, both pyramid faces at f = 0), so
+    that part keeps the signs of the multipliers it started from.
+    Returns x, y (scaled) and `sign_ok`: the multipliers have the signs the active set implies.
+    """
+    B, n = q.shape
+    m = l.shape[-1]
+    act = lower | upper | is_eq
+    b = jnp.where(act, jnp.where(upper, u, l), 0.0)
+    af = act.astype(q.dtype)
+    Aa = A * af[:, :, None]
+    top = jnp.concatenate([P, jnp.swapaxes(Aa, -1, -2)], axis=-1)
+    bot = jnp.concatenate([Aa, -jnp.eye(m, dtype=q.dtype) * (1.0 - af)[:, None, :]], axis=-1)
+    K0 = jnp.concatenate([top, bot], axis=-2)
+    reg = jnp.concatenate([jnp.full((B, n), delta, q.dtype), -delta * af], axis=-1)
+    Kd = K0 + reg[:, :, None] * jnp.eye(n + m, dtype=q.dtype)
+    lu, piv, _ = jax.lax.linalg.lu(Kd)
+    rhs = jnp.concatenate([-q, b], axis=-1)
+
+    def lu_solve(r):
+        return jax.scipy.linalg.lu_solve((lu, piv), r[..., None])[..., 0]
+
+    sol = lu_solve(rhs + delta * jnp.concatenate([x, -y * af], axis=-1))
+    for _ in range(refine):
+        sol = sol + lu_solve(rhs - _mv(K0, sol))
+    sol = jnp.where(jnp.isfinite(sol), sol, 0.0)
+    xp, yp = sol[:, :n], sol[:, n:] * af
+    tol = 1e-5 * jnp.maximum(_amax(yp), 1.0)[:, None]
+    sign_ok = jnp.all(jnp.where(lower & ~is_eq, yp <= tol, True) & jnp.where(upper & ~is_eq, yp >= -tol, True),
+                      axis=-1)
+    return xp, yp, sign_ok
+
+
+def _rho_estimate(F, P, q, A, z, y, rho_vec, rho):
+    """OSQP compute_rho_estimate on the scaled problem, at the current (z, y)."""
+    x = _x_from_w(F, rho_vec * z - y)
+    Ax = _mv(A, x)
+    Px = _mv(P, x)
+    Aty = _mtv(A, y)
+    rp = _amax(Ax - z) / (jnp.maximum(_amax(z), _amax(Ax)) + DIVISION_TOL)
+    rd = _amax(Px + q + Aty) / (jnp.maximum(jnp.maximum(_amax(q), _amax(Aty)), _amax(Px)) + DIVISION_TOL)
+    new = rho * jnp.sqrt(rp / (rd + DIVISION_TOL))
+    new = jnp.clip(new, RHO_MIN, RHO_MAX)
+    return jnp.where(jnp.isfinite(new), new, rho)
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _solve_jit(P, q, A, l, u, wz, wy, wrho, settings):
+    batch = jnp.broadcast_shapes(P.shape[:-2], q.shape[:-1], A.shape[:-2], l.shape[:-1], u.shape[:-1])
+    n, m = q.shape[-1], l.shape[-1]
+    nb = 1
+    for s in batch:
+        nb *= s
+
+    def flat(a, tail):
+        return jnp.broadcast_to(a, batch + tail).reshape((nb,) + tail)
+
+    args = [flat(P, (n, n)), flat(q, (n,)), flat(A, (m, n)), flat(l, (m,)), flat(u, (m,))]
+    if wz is not None:
+        wz, wy = flat(wz, (m,)), flat(wy, (m,))
+    if wrho is not None:
+        wrho = flat(wrho, ())
+    sol = _solve_flat(*args, wz, wy, wrho, settings)
+    return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), sol)
+
+
+def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any] = None) -> QPSolution:
+    """Solve a batch of dense QPs  min 1/2 x'Px + q'x  s.t.  l <= Ax <= u  with a fixed ADMM budget.
+
+    Args:
+      P: (..., n, n) symmetric PSD cost (only its symmetric part is used).
+      q: (..., n) linear cost.
+      A: (..., m, n) constraint matrix.
+      l, u: (..., m) bounds; ±inf allowed; l == u makes an equality row.
+      settings: QPSettings (static). `QPSettings()` is the cold-start default;
+        `QPSettings.warm()` the controller's warm-started setting.
+      warm: optional warm start: a QPWarmStart(x, z, y[, rho]) or the previous QPSolution
+        (shapes as the outputs). Only z, y (and rho if given) are used.
+
+    Returns:
+      QPSolution (fields documented there), every array finite, batch shape = the
+      broadcast of the inputs' leading axes. dtype follows the inputs (float32 unless
+      x64 is on and float64 is passed).
+
+    jit-able, vmap-able and differentiable only in the trivial sense (no custom VJP).
+    """
+    settings = settings.validate()
+    P, q, A, l, u = (jnp.asarray(a) for a in (P, q, A, l, u))
+    dtype = jnp.result_type(P, q, A, l, u)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.float32
+    P, q, A, l, u = (a.astype(dtype) for a in (P, q, A, l, u))
+    if P.ndim < 2 or q.ndim < 1 or A.ndim < 2 or l.ndim < 1 or u.ndim < 1:
+        raise UsageError(f"solve: need P (...,n,n), q (...,n), A (...,m,n), l/u (...,m); got shapes "
+                         f"{P.shape}, {q.shape}, {A.shape}, {l.shape}, {u.shape}")
+    n, m = q.shape[-1], l.shape[-1]
+    if P.shape[-2:] != (n, n) or A.shape[-2:] != (m, n) or u.shape[-1] != m:
+        raise UsageError(f"solve: inconsistent shapes P {P.shape}, q {q.shape}, A {A.shape}, l {l.shape}, "
+                         f"u {u.shape}; need P (...,n,n), q (...,n), A (...,m,n), l/u (...,m)")
+    try:
+        jnp.broadcast_shapes(P.shape[:-2], q.shape[:-1], A.shape[:-2], l.shape[:-1], u.shape[:-1])
+    except ValueError:
+        raise UsageError(f"solve: batch axes do not broadcast: P {P.shape}, q {q.shape}, A {A.shape}, "
+                         f"l {l.shape}, u {u.shape}") from None
+    wz = wy = wrho = None
+    if warm is not None:
+        if getattr(warm, "z", None) is None or getattr(warm, "y", None) is None:
+            raise UsageError("solve: warm start needs z and y (a QPWarmStart(x, z, y) or a QPSolution)")
+        wz = jnp.asarray(warm.z, dtype)
+        wy = jnp.asarray(warm.y, dtype)
+        if wz.shape[-1] != m or wy.shape[-1] != m:
+            raise UsageError(f"solve: warm z {wz.shape} / y {wy.shape} must end in m={m}")
+        if getattr(warm, "rho", None) is not None:
+            wrho = jnp.asarray(warm.rho, dtype)
+    return _solve_jit(P, q, A, l, u, wz, wy, wrho, settings)

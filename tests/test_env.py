@@ -1,0 +1,225 @@
+"""The batched env (paper III-A/B/C/F): families, per-env terrain, obs layout, reward, termination, NaN.
+
+One batch, compiled once per session: the five training families, two flat terrains 0.25 m apart
+and one flat env that gets an out-of-range action, all under the TSID, stepped a few policy steps.
+"""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_loco import heightmap as hmap
+from mjx_loco import terrain as T
+from mjx_loco.common import UsageError
+from mjx_loco.env import (TERM_NAMES, EnvConfig, LocoEnv, foothold_target, is_terminated, quat_to_rpy,
+                          reward_terms, weighted_reward)
+from mjx_loco.planner import HeuristicPlanner
+
+pytestmark = pytest.mark.slow
+
+FAMS = T.TRAIN_FAMILIES
+I_FLAT, I_RAISED, I_CLIP = len(FAMS), len(FAMS) + 1, len(FAMS) + 2
+RAISE = 0.25
+N_STEPS = 3
+BIG_ACTION = np.array([10.0, -10.0, 10.0, 10.0, -10.0, 10.0], np.float32)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return LocoEnv(EnvConfig(terrain_obs="map"))
+
+
+@pytest.fixture(scope="module")
+def batch(env):
+    tc = env.tcfg
+    keys = jax.random.split(jax.random.PRNGKey(3), len(FAMS))
+    hs = [T.generate(k, f, tc) for k, f in zip(keys, FAMS)]
+    flat = jnp.zeros((tc.ny, tc.nx))
+    hs += [flat, flat + RAISE, flat]
+    fam = jnp.array([T.family_id(f) for f in FAMS] + [0, 0, 0], jnp.int32)
+    heights = jnp.stack(hs)
+    B = heights.shape[0]
+    reset = jax.jit(jax.vmap(env.reset_on_terrain))
+    step = jax.jit(jax.vmap(env.step))
+    planner = jax.jit(jax.vmap(HeuristicPlanner(env)))
+    s0 = reset(jax.random.split(jax.random.PRNGKey(4), B), heights, fam)
+    states, actions = [s0], []
+    for i in range(N_STEPS):
+        a = planner(states[-1].obs)
+        if i == 0:
+            a = a.at[I_CLIP].set(BIG_ACTION)
+        actions.append(a)
+        states.append(step(states[-1], a))
+    return dict(heights=heights, states=states, actions=actions, step=step, planner=planner)
+
+
+@pytest.mark.parametrize("k", range(len(FAMS)), ids=FAMS)
+def test_family_jits_shapes_no_nan(env, batch, k):
+    for s in batch["states"]:
+        assert s.obs.shape == (len(batch["heights"]), env.obs_size)
+        assert np.all(np.isfinite(np.asarray(s.obs[k])))
+        assert np.isfinite(float(s.reward[k]))
+        assert np.all(np.isfinite(np.asarray(s.data.qpos[k])))
+        assert float(s.done[k]) == 0.0
+        assert float(s.metrics["nan_terminations"][k]) == 0.0
+    np.testing.assert_array_equal(np.asarray(batch["states"][-1].info["heights"][k]), np.asarray(batch["heights"][k]))
+    assert int(batch["states"][0].info["family"][k]) == T.family_id(FAMS[k])
+
+
+def test_per_env_terrain_reaches_physics(env, batch):
+    # two flat terrains 0.25 m apart: if the physics did not see each env's own hfield, the raised
+    # robot would be in free fall (no contact force) and its feet would not stay 0.25 m higher
+    s = batch["states"][-1]
+    feet = np.asarray(s.data.site_xpos[:, env.foot_sites, 2])            # (B, 2)
+    stance = np.asarray(s.info["gait"].phase.stance)
+    z_st = feet[np.arange(len(feet)), stance]
+    assert abs(z_st[I_FLAT]) < 0.01 and abs(z_st[I_RAISED] - RAISE) < 0.01
+    assert np.all(feet[[I_FLAT, I_RAISED]].min(axis=1) > np.array([0.0, RAISE]) - 0.01)
+    f = np.asarray(jax.vmap(env._contacts.foot_forces)(s.data))          # (B, 2, 3)
+    weight = 48.0 * 9.81 * 0.4
+    assert f[I_FLAT, :, 2].sum() > weight and f[I_RAISED, :, 2].sum() > weight
+    hd = [np.asarray(env.model_for(batch["heights"][i]).hfield_data) for i in range(len(FAMS))]
+    assert all(not np.array_equal(hd[0], h) for h in hd[1:])
+
+
+@pytest.mark.parametrize("mode,size", [("map", 800), ("blind", 800), ("none", 0), ("latent", 3)])
+def test_obs_layout_per_terrain_mode(env, batch, mode, size):
+    enc = (lambda m: jnp.stack([m.mean(), m.min(), m.max()])) if mode == "latent" else None
+    e = LocoEnv(dataclasses.replace(env.cfg, terrain_obs=mode), terrain_encoder=enc)
+    assert e.obs_size == 21 + size
+    lay = e.obs_layout()
+    assert sum(sl.stop - sl.start for sl in lay.values()) == e.obs_size
+    s = batch["states"][1]
+    obs = jax.jit(jax.vmap(e._observe))(s.data, s.info)
+    assert obs.shape == (len(batch["heights"]), e.obs_size)
+    o = np.asarray(obs)
+    np.testing.assert_allclose(o[:, lay["command"]], np.asarray(s.info["command"]), atol=1e-6)
+    np.testing.assert_allclose(o[:, lay["prev_action"]], np.asarray(s.info["prev_action"]), atol=1e-6)
+    k = 0
+    d = jax.tree.map(lambda x: x[k], s.data)
+    maps = np.asarray(hmap.sample(batch["heights"][k], e.tcfg, d.qpos[0:3], quat_to_rpy(d.qpos[3:7])[2]))
+    terr = o[k, lay["terrain"]]
+    if mode == "map":
+        np.testing.assert_allclose(terr, maps.reshape(-1), atol=1e-5)
+    elif mode == "blind":
+        np.testing.assert_allclose(terr, e.cfg.blind_map_height)       # the flat map, whatever the terrain
+    elif mode == "latent":
+        np.testing.assert_allclose(terr, [maps.mean(), maps.min(), maps.max()], atol=1e-5)
+    # stance-frame base height and swing-foot position agree with the data
+    st = int(s.info["gait"].phase.stance[k])
+    p_st = np.asarray(d.site_xpos[env.foot_sites[st]])
+    np.testing.assert_allclose(o[k, lay["h_b"]][0], float(d.qpos[2]) - p_st[2], atol=1e-5)
+    p_sw = np.asarray(d.site_xpos[env.foot_sites[1 - st]]) - p_st
+    np.testing.assert_allclose(np.linalg.norm(o[k, lay["p_sw"]]), np.linalg.norm(p_sw), atol=1e-5)
+
+
+def test_latent_mode_needs_an_encoder():
+    with pytest.raises(UsageError):
+        LocoEnv(EnvConfig(terrain_obs="latent"))
+    with pytest.raises(UsageError):
+        EnvConfig(terrain_obs="depth").validate()
+
+
+def test_action_clipping(env, batch):
+    lo, hi = env.action_low, env.action_high
+    a = jnp.array([10.0, -10.0, 0.0, -1.0, 0.1, 10.0])
+    np.testing.assert_allclose(env.clip_action(a), np.clip(np.asarray(a), lo, hi))
+    s0, s1 = batch["states"][0], batch["states"][1]
+    np.testing.assert_allclose(np.asarray(s1.info["prev_action"][I_CLIP]), np.clip(BIG_ACTION, lo, hi))
+    # the swing target of that env came from the clipped action (landing point w.r.t. the base)
+    # unless a touchdown replaced it within the step
+    g = jax.tree.map(lambda x: x[I_CLIP], s1.info["gait"])
+    if float(s1.metrics["touchdowns"][I_CLIP]) == 0:
+        base0 = np.asarray(s0.data.qpos[I_CLIP, 0:3])
+        yaw0 = float(quat_to_rpy(s0.data.qpos[I_CLIP, 3:7])[2])
+        c, s_ = np.cos(yaw0), np.sin(yaw0)
+        p = np.clip(BIG_ACTION, lo, hi)
+        np.testing.assert_allclose(np.asarray(g.target[:2]), base0[:2] + [c * p[0] - s_ * p[1], s_ * p[0] + c * p[1]],
+                                   atol=1e-5)
+        assert float(g.clearance) == pytest.approx(hi[3])
+
+
+def test_reward_terms_in_unit_interval_and_weighted_sum(env, batch):
+    w = env.cfg.reward_weights
+    for s in batch["states"][1:]:
+        terms = {n: np.asarray(s.metrics[f"reward/{n}"]) for n in TERM_NAMES}
+        for n, v in terms.items():
+            assert np.all((v >= 0.0) & (v <= 1.0)), n
+        np.testing.assert_allclose(np.asarray(s.reward), sum(wi * terms[n] for wi, n in zip(w, TERM_NAMES)),
+                                   rtol=1e-5, atol=1e-6)
+    # the reward is not constant: the swing-force and action terms respond
+    s = batch["states"][2]
+    assert float(s.metrics["reward/a"][I_CLIP]) < 0.5     # big action change after the clipped action
+
+
+def test_reward_terms_formula():
+    z3, z6 = jnp.zeros(3), jnp.zeros(6)
+    kw = dict(vbar=jnp.array([0.5, 0.0]), command=jnp.array([0.5, 0.0]), land_rel=z3, foothold=z3,
+              z_max=jnp.asarray(0.05), clearance_ref=jnp.asarray(0.05), swing_force_sq=jnp.asarray(0.0),
+              action=z6, prev_action=z6, scales=(1.0,) * 6 + (1e-4, 1.0))
+    t = reward_terms(**kw)
+    assert all(float(v) == pytest.approx(1.0) for v in t.values())
+    assert float(weighted_reward(t, EnvConfig().reward_weights)) == pytest.approx(sum(EnvConfig().reward_weights))
+    t = reward_terms(**{**kw, "vbar": jnp.array([0.0, 0.3]), "swing_force_sq": jnp.asarray(100.0 ** 2),
+                        "action": jnp.ones(6)})
+    assert float(t["vx"]) == pytest.approx(np.exp(-0.25))
+    assert float(t["vy"]) == pytest.approx(np.exp(-0.09))
+    assert float(t["swf"]) == pytest.approx(np.exp(-1.0))
+    assert float(t["a"]) == pytest.approx(np.exp(-6.0))
+    # foothold: x = v_x^d T (our reading of the paper's v/T), y = v_y^d T +- 0.1 on the swing side
+    np.testing.assert_allclose(foothold_target(jnp.array([0.5, 0.1]), jnp.asarray(0), 0.4, 0.1), [0.2, -0.06], atol=1e-6)
+    np.testing.assert_allclose(foothold_target(jnp.array([0.5, 0.1]), jnp.asarray(1), 0.4, 0.1), [0.2, 0.14], atol=1e-6)
+
+
+def test_termination_rules():
+    ok = jnp.array([0.1, -0.2, 0.0])
+    assert not bool(is_terminated(ok, jnp.asarray(0.9), 1.0, 0.4))
+    assert bool(is_terminated(jnp.array([0.0, 1.2, 0.0]), jnp.asarray(0.9), 1.0, 0.4))     # pitch
+    assert bool(is_terminated(jnp.array([-1.1, 0.0, 0.0]), jnp.asarray(0.9), 1.0, 0.4))    # roll
+    assert bool(is_terminated(ok, jnp.asarray(0.35), 1.0, 0.4))                           # base too low
+    assert not bool(is_terminated(jnp.array([0.0, 0.0, 3.0]), jnp.asarray(0.9), 1.0, 0.4))  # yaw is free
+
+
+def test_pitch_nan_and_truncation_in_the_batch(env, batch):
+    s = batch["states"][-1]
+    pitch = 1.3
+    q = s.data.qpos.at[0, 3:7].set(jnp.array([np.cos(pitch / 2), 0.0, np.sin(pitch / 2), 0.0]))
+    qvel = s.data.qvel.at[1, 7].set(jnp.nan)
+    info = dict(s.info, step=s.info["step"].at[I_FLAT].set(env.cfg.episode_length - 1))
+    s = s.replace(data=s.data.replace(qpos=q, qvel=qvel), info=info)
+    n = batch["step"](s, batch["planner"](jnp.nan_to_num(s.obs)))
+    done = np.asarray(n.done)
+    nan = np.asarray(n.metrics["nan_terminations"])
+    assert done[0] == 1.0 and float(n.metrics["terminated"][0]) == 1.0
+    assert done[1] == 1.0 and nan[1] == 1.0
+    assert np.all(np.isfinite(np.asarray(n.obs[1]))) and np.isfinite(float(n.reward[1]))
+    assert done[I_FLAT] == 1.0 and float(n.info["truncation"][I_FLAT]) == 1.0
+    others = [i for i in range(len(done)) if i not in (0, 1, I_FLAT, I_CLIP)]
+    assert np.all(nan[[0] + others] == 0.0)
+    assert np.all(done[others] == 0.0)
+    assert np.all(np.isfinite(np.asarray(n.data.qpos)[others]))
+
+
+def test_planner_steps_to_the_swing_side(env, batch):
+    s = batch["states"][0]
+    a = np.asarray(batch["planner"](s.obs))
+    stance = np.asarray(s.info["gait"].phase.stance)
+    # stance 0 (left) -> the right foot swings -> lands to the right of the base (p_Y < 0)
+    np.testing.assert_array_equal(np.sign(a[:, 1]), np.where(stance == 0, -1.0, 1.0))
+
+
+def test_random_reset_draws_families_and_terrains():
+    e = LocoEnv(EnvConfig(controller="pd", terrain_obs="none"))
+    s = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(0), 3))
+    fams = np.asarray(s.info["family"])
+    assert set(fams.tolist()) <= {T.family_id(f) for f in FAMS}
+    h = np.asarray(s.info["heights"])
+    assert not np.array_equal(h[0], h[1]) and not np.array_equal(h[1], h[2])
+    assert s.obs.shape == (3, 21)
+    # feet rest on the terrain: the lowest foot sphere touches the ground under it
+    z = np.asarray(s.data.site_xpos[:, e.foot_sites, 2]).min(axis=1)
+    ground = np.asarray(jax.vmap(lambda hh, p: hmap.sample_points(hh, e.tcfg, p))(
+        s.info["heights"], s.data.site_xpos[:, e.foot_sites, :2])).min(axis=1)
+    assert np.all(z > ground - 0.05) and np.all(z < ground + 0.3)

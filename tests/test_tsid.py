@@ -1,0 +1,300 @@
+"""TSID (section III-E): kinematics vs MuJoCo C, QP solutions vs MuJoCo C inverse dynamics, and
+closed-loop standing / stepping in MJX with the batched QP solver (mjx_loco.qp)."""
+import copy
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import osqp
+import pytest
+import scipy.sparse as sp
+from mujoco import mjx
+
+from mjx_loco import robot
+from mjx_loco.control import trajectories as TR
+from mjx_loco.control import tsid as T
+from mjx_loco.qp import solve
+
+CFG = T.TSIDConfig()
+STANCES = {"double": (1.0, 1.0), "left": (1.0, 0.0), "flight": (0.0, 0.0)}
+
+
+class Setup:
+    def __init__(self, closed):
+        self.m = robot.load_model(closed_chain=closed)
+        self.info = robot.robot_info(self.m)
+        self.tm = T.make_tsid_model(self.m, self.info)
+        self.mx = mjx.put_model(self.m)
+        mx, tm = self.mx, self.tm
+
+        @jax.jit
+        def build(dx, refs, stance):
+            dx = mjx.fwd_velocity(mx, mjx.fwd_position(mx, dx))
+            qp, aux = T.build_qp(tm, CFG, mx, dx, refs, stance)
+            return qp, aux, dx
+
+        self.build = build
+
+    def random_state(self, seed):
+        """A state near the crouch in floor contact; loops closed in position and velocity."""
+        m, info = self.m, self.info
+        rng = np.random.default_rng(seed)
+        d = mujoco.MjData(m)
+        d.qpos[:] = info.key(robot.KEY_CROUCH)
+        d.qpos[2] -= 0.002
+        d.qpos[np.array(info.leg_qpos_adr)] += rng.normal(size=12) * 0.05
+        d.qvel[:] = rng.normal(size=m.nv) * 0.3
+        if info.closed_chain:
+            for s in range(2):
+                ank = info.leg_qpos_adr[6 * s + 4]
+                c, r = info.chain_qpos_adr[2 * s:2 * s + 2]
+                d.qpos[c], d.qpos[r] = d.qpos[ank], -d.qpos[ank]
+            mujoco.mj_forward(m, d)
+            N = d.efc_J.reshape(d.nefc, m.nv)[:d.ne]
+            d.qvel[:] -= np.linalg.pinv(N) @ (N @ d.qvel)
+        mujoco.mj_forward(m, d)
+        feet = d.site_xpos[list(info.foot_sites)]
+        refs = T.TSIDRefs.standing(info, 0.92, heading=0.1).replace(
+            foot_pos=jnp.asarray(feet + np.array([0.05, 0.0, 0.04]), jnp.float32),
+            foot_vel=jnp.full((2, 3), 0.1), foot_acc=jnp.full((2, 3), -0.5),
+            base_vel=jnp.array([0.3, -0.1, 0.0]))
+        return d, refs
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["open", "closed"])
+def setup(request):
+    return Setup(request.param)
+
+
+def _c_jacobians(m, d, info):
+    """Contact-point and foot Jacobians, Jdot qd and the loop-closure rows from MuJoCo C."""
+    Jc, dJc = [], []
+    for k in range(2):
+        for s in info.contact_sites[k]:
+            j, jd = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            mujoco.mj_jacSite(m, d, j, None, s)
+            mujoco.mj_jacDot(m, d, jd, None, d.site_xpos[s], m.site_bodyid[s])
+            Jc.append(j), dJc.append(jd @ d.qvel)
+    Jf, dJf = [], []
+    for k in range(2):
+        s = info.foot_sites[k]
+        jp, jr, dp, dr = (np.zeros((3, m.nv)) for _ in range(4))
+        mujoco.mj_jac(m, d, jp, jr, d.site_xpos[s], m.site_bodyid[s])
+        mujoco.mj_jacDot(m, d, dp, dr, d.site_xpos[s], m.site_bodyid[s])
+        Jf.append(np.concatenate([jr, jp])), dJf.append(np.concatenate([dr, dp]) @ d.qvel)
+    N = d.efc_J.reshape(d.nefc, m.nv)[:d.ne]
+    return np.concatenate(Jc), np.concatenate(dJc), np.stack(Jf), np.stack(dJf), N
+
+
+def test_kinematics_match_mujoco_c(setup):
+    """Jacobians and Jdot qd (MJX cdof_dot route) against mj_jac / mj_jacDot, and against jax.jvp
+    of the kinematics (autodiff route)."""
+    S = setup
+    d, refs = S.random_state(0)
+    _, aux, dx = S.build(mjx.put_data(S.m, d), refs, jnp.ones(2))
+    kin = aux.kin
+    Jc, dJc, Jf, dJf, N = _c_jacobians(S.m, d, S.info)
+    np.testing.assert_allclose(np.asarray(kin.J_point).reshape(-1, S.m.nv), Jc, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(kin.J_foot), Jf, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(kin.dJ_foot), dJf, atol=2e-4, rtol=1e-4)
+    if S.info.closed_chain:
+        # loop-closure rows = MuJoCo's connect rows; the projector spans their rank-2 range
+        np.testing.assert_allclose(np.asarray(kin.N), N, atol=2e-5)
+        Pr = np.asarray(kin.loop_proj)
+        for e in range(S.info.n_connect):
+            Ne = N[3 * e:3 * e + 3]
+            assert np.linalg.matrix_rank(Ne, tol=1e-6) == 2
+            np.testing.assert_allclose(Pr[e] @ Ne, Ne, atol=2e-5)
+            np.testing.assert_allclose(np.trace(Pr[e]), 2.0, atol=1e-4)
+    # autodiff reference for one contact point of each foot
+    sites = [S.info.contact_sites[k][0] for k in range(2)]
+
+    @jax.jit
+    def autodiff(dd):
+        return jnp.stack([T.point_bias_acc_autodiff(S.mx, dd, int(S.m.site_bodyid[s]),
+                                                    jnp.asarray(S.m.site_pos[s]), S.tm) for s in sites])
+
+    ad = np.asarray(autodiff(dx))
+    for k in range(2):
+        np.testing.assert_allclose(ad[k], dJc[3 * 4 * k:3 * 4 * k + 3], atol=2e-4, rtol=1e-4)
+
+
+def _osqp(qp):
+    P, q, A, l, u = (np.asarray(a, np.float64) for a in qp)
+    s = osqp.OSQP()
+    s.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(A), l, u, eps_abs=1e-9, eps_rel=1e-9,
+            max_iter=200000, polishing=True, verbose=False)
+    r = s.solve()
+    assert r.info.status == "solved", r.info.status
+    return r.x
+
+
+def _check_against_c(S, d, qp, aux, x, stance, tol_dyn, tol_acc, tol_ineq):
+    m, info = S.m, S.info
+    xj = jnp.asarray(x, jnp.float32)
+    qdd, f, lam = T.unpack(S.tm, CFG, xj)
+    lam = np.asarray(lam)
+    qdd, f = np.asarray(qdd, np.float64), np.asarray(f, np.float64)
+    tau = np.asarray(T.torques(aux, xj), np.float64)
+    Jc, dJc, Jf, dJf, N = _c_jacobians(m, d, info)
+    # MuJoCo C inverse dynamics with constraints off: qfrc_inverse = M qdd + bias - passive
+    m2 = copy.copy(m)
+    m2.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    d2 = copy.copy(d)
+    d2.qacc[:] = qdd
+    mujoco.mj_inverse(m2, d2)
+    B = np.zeros((m.nv, m.nu))
+    B[list(info.actuator_dofs), np.arange(m.nu)] = 1.0
+    rhs = B @ tau + Jc.T @ f.reshape(-1) + (N.T @ lam if info.closed_chain else 0.0)
+    np.testing.assert_allclose(d2.qfrc_inverse, rhs, atol=tol_dyn)
+    # stance feet: zero spatial acceleration; swing feet: no force
+    for k in range(2):
+        fk = f[4 * k:4 * k + 4]
+        if stance[k]:
+            np.testing.assert_allclose(Jf[k] @ qdd + dJf[k], 0.0, atol=tol_acc)
+            R = d.xmat[info.foot_bodies[k]].reshape(3, 3)
+            fl = fk @ R                                          # foot-frame components
+            assert (np.abs(fl[:, :2]).max(1) <= CFG.mu * fl[:, 2] + tol_ineq).all()
+            assert (fl[:, 2] >= -tol_ineq).all() and (fl[:, 2] <= CFG.f_max + tol_ineq).all()
+        else:
+            np.testing.assert_allclose(fk, 0.0, atol=tol_ineq)
+    if info.closed_chain:
+        for e in range(m.neq):   # loop closure N qdd + Ndot qd = Baumgarte terms (0 here: loop closed)
+            b1, b2 = m.eq_obj1id[e], m.eq_obj2id[e]
+            p1 = d.xpos[b1] + d.xmat[b1].reshape(3, 3) @ m.eq_data[e, 0:3]
+            p2 = d.xpos[b2] + d.xmat[b2].reshape(3, 3) @ m.eq_data[e, 3:6]
+            j1, j2 = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            mujoco.mj_jacDot(m, d, j1, None, p1, b1)
+            mujoco.mj_jacDot(m, d, j2, None, p2, b2)
+            np.testing.assert_allclose(N[3 * e:3 * e + 3] @ qdd + (j1 - j2) @ d.qvel, 0.0, atol=tol_acc)
+    assert (np.abs(tau) <= np.array(info.torque_limits) + tol_ineq).all()
+    return tau
+
+
+@pytest.mark.parametrize("stance_name", list(STANCES))
+def test_qp_solution_satisfies_mujoco_inverse_dynamics(setup, stance_name):
+    """On random states, (qdd, f, lambda, tau) of the QP satisfy MuJoCo C's inverse dynamics and the
+    constraints: with OSQP at 1e-9 (assembly check) and with mjx_loco.qp at its own tolerance."""
+    S = setup
+    stance = STANCES[stance_name]
+    for seed in (1, 2):
+        d, refs = S.random_state(seed)
+        qp, aux, _ = S.build(mjx.put_data(S.m, d), refs, jnp.array(stance))
+        n, mrows = S.tm.n_x, S.tm.n_rows
+        assert qp.P.shape == (n, n) and qp.A.shape == (mrows, n)
+        x = _osqp(qp)
+        _check_against_c(S, d, qp, aux, x, stance, tol_dyn=2e-3, tol_acc=1e-4, tol_ineq=1e-3)
+        sol = solve(*qp)     # the batched ADMM, cold, default settings (jitted inside)
+        assert bool(sol.ok)
+        # scale the check by what the solver reports (its primal residual, N or m/s^2 rows)
+        tol = 10 * float(sol.prim_res) + 1e-3
+        _check_against_c(S, d, qp, aux, np.asarray(sol.x), stance, tol_dyn=tol + 2e-3, tol_acc=tol,
+                         tol_ineq=tol * CFG.force_scale)
+
+
+# ------------------------------------------------------------------------------- closed loop
+
+WARM = T.controller_qp_settings(25)
+
+
+def _closed_loop(S, n_steps, kick, stepping):
+    """Run TSID in the loop in MJX (one QP per 1 ms step, warm-started). Returns per-step traces."""
+    m, info, tm, mx = S.m, S.info, S.tm, S.mx
+    d = mujoco.MjData(m)
+    d.qpos[:] = info.key(robot.KEY_CROUCH)
+    d.qpos[2] -= 0.001
+    d.qvel[:6] = kick
+    mujoco.mj_forward(m, d)
+    feet0 = d.site_xpos[list(info.foot_sites)].copy()
+    refs0 = T.TSIDRefs.standing(info, robot.CROUCH_HEIGHT, foot_pos=feet0)
+    scfg = TR.SwingConfig()
+    omega = np.sqrt(9.81 / 0.87)
+    b = 0.18 / (1 + np.exp(omega * scfg.step_duration))   # LIP period-2 lateral offset
+    split = lambda r: (r[0], r[1:])                        # noqa: E731
+
+    def stand_refs(dx):
+        # weight shift over (left foot - b) before stepping; plain standing otherwise
+        vy = 5.0 * (feet0[0, 1] - b - dx.qpos[1]) if stepping else 0.0
+        return refs0.replace(base_vel=jnp.array([0.0, 1.0, 0.0]) * vy)
+
+    @jax.jit
+    def run(dx):
+        _, (sol, _) = split(T.tsid_step(tm, CFG, mx, mjx.fwd_velocity(mx, mjx.fwd_position(mx, dx)),
+                                        stand_refs(dx), jnp.ones(2), None, T.reset_qp_settings()))
+
+        def stand(c, _):
+            dx, sol = c
+            dx, (sol, out) = T.controlled_step(
+                mx, dx, lambda dd: split(T.tsid_step(tm, CFG, mx, dd, stand_refs(dx), jnp.ones(2), sol, WARM)))
+            return (dx, sol), (dx.qpos[:3], dx.qpos[3:7], out.prim_res, jnp.zeros((), jnp.int32),
+                               jnp.zeros(3), jnp.zeros(3))
+
+        def walk(c, _):
+            dx, sol, g = c
+            fn = T.foot_normal_forces(tm, mx, dx)
+            feet = dx.site_xpos[np.array(info.foot_sites)]
+            g, _ = TR.update_gait(g, feet, fn[1 - g.stance] > 30.0, 0.001, scfg)
+            sw = 1 - g.stance
+            # capture-point foot placement (a test harness standing in for the planner)
+            xi = dx.qpos[:2] + dx.qvel[:2] / omega
+            pst = g.stance_pos
+            xiT = pst[:2] + (xi - pst[:2]) * jnp.exp(omega * jnp.maximum(scfg.step_duration - g.t_phase, 0.0))
+            side = jnp.where(sw == 0, 1.0, -1.0)
+            rel = xiT + jnp.array([0.0, side * b]) - pst[:2]
+            rel = jnp.array([jnp.clip(rel[0], -0.3, 0.3), side * jnp.clip(side * rel[1], 0.12, 0.4)])
+            tgt = jnp.concatenate([pst[:2] + rel, pst[2:]])
+            p, v, a = TR.swing_trajectory(g.t_phase, g.swing_start, tgt, jnp.float32(0.06), scfg)
+            sel = jnp.eye(2)[sw][:, None]
+            refs = refs0.replace(base_pos=jnp.array([0.0, 0.0, robot.CROUCH_HEIGHT]) + pst[2],
+                                 base_vel=jnp.concatenate([dx.qvel[:2], jnp.zeros(1)]),  # LIP: xy free
+                                 foot_pos=sel * p + (1 - sel) * feet, foot_vel=sel * v, foot_acc=sel * a)
+            dx, (sol, out) = T.controlled_step(
+                mx, dx, lambda dd: split(T.tsid_step(tm, CFG, mx, dd, refs, jnp.eye(2)[g.stance], sol, WARM)))
+            return (dx, sol, g), (dx.qpos[:3], dx.qpos[3:7], out.prim_res, g.steps, p,
+                                  dx.site_xpos[np.array(info.foot_sites)][sw])
+
+        n_stand = 600 if stepping else n_steps
+        (dx, sol), tr1 = jax.lax.scan(stand, (dx, sol), None, length=n_stand)
+        if not stepping:
+            return tr1
+        g = TR.GaitState.init(0, dx.site_xpos[np.array(info.foot_sites)])
+        _, tr2 = jax.lax.scan(walk, (dx, sol, g), None, length=n_steps)
+        return tr2
+
+    return jax.tree.map(np.asarray, run(mjx.put_data(m, d)))
+
+
+@pytest.fixture(scope="module")
+def standing_open():
+    return _closed_loop(Setup(False), 1500, np.array([0.3, -0.2, 0.1, 0.3, -0.3, 0.2]), stepping=False)
+
+
+def _tilt(quat):
+    # angle between the pelvis z axis and world z
+    w, x, y, z = quat.T
+    return np.arccos(np.clip(1 - 2 * (x**2 + y**2), -1, 1))
+
+
+def test_standing_closed_loop(standing_open):
+    """1.5 s of double support under TSID after a kick of the pelvis (0.3 m/s, 0.3 rad/s): the
+    robot stays up at the commanded 0.92 m, upright, with small QP residuals once warm."""
+    pos, quat, prim, _, _, _ = standing_open
+    assert np.isfinite(pos).all()
+    assert np.abs(pos[:, 2] - robot.CROUCH_HEIGHT).max() < 0.02
+    assert np.abs(pos[-200:, 2] - robot.CROUCH_HEIGHT).max() < 0.005
+    assert _tilt(quat).max() < 0.1 and _tilt(quat[-200:]).max() < 0.01
+    assert np.median(prim) < 1e-3 and np.percentile(prim[200:], 99) < 2e-2 and prim[-500:].max() < 5e-3
+
+
+def test_stepping_in_place():
+    """Stepping in place with swing trajectories (III-D) and a capture-point test planner."""
+    pos, quat, prim, steps, ref, swing = _closed_loop(Setup(False), 2000, np.zeros(6), stepping=True)
+    assert np.isfinite(pos).all()
+    assert steps[-1] >= 4
+    assert np.abs(pos[:, 2] - robot.CROUCH_HEIGHT).max() < 0.03
+    assert _tilt(quat).max() < 0.15
+    assert np.median(prim) < 1e-2
+    # the swing foot follows its reference (a 6 cm apex) to within a couple of cm
+    assert np.abs(swing - ref).max(axis=1).mean() < 0.02
+    assert swing[:, 2].max() > 0.04
