@@ -16,11 +16,15 @@ PRESET ?= default
 LATENT ?=
 RUN    ?=
 ARGS   ?=
+GROUP  ?=
+DOCS   ?=
 
-.PHONY: install test train-vae ablate-vae bench bench-qp bench-vae clean help walk-demo video bench-env
+.PHONY: install test train-vae ablate-vae bench bench-qp bench-vae clean help walk-demo video bench-env install-osmesa
 
 help:
-	@echo "make test | train-vae [PRESET=default|smoke|paper] [LATENT=m] [RUN=dir] | ablate-vae | bench-qp | bench-vae"
+	@echo "make test | train-vae [PRESET=default|smoke|paper] [LATENT=m] [RUN=dir] | ablate-vae [PRESET=..] [RUN=dir]"
+	@echo "     walk-demo [PRESET=smoke|full] [RUN=dir] | video [RUN=dir] | bench (= bench-qp bench-vae bench-env)"
+	@echo "     any target: ARGS='extra flags', SYSTEM_PYTHON=1 to use python3 instead of .venv"
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -38,7 +42,7 @@ train-vae: $(STAMP)
 	$(PY) -m mjx_loco.vae.main --preset $(PRESET) $(if $(LATENT),--latent $(LATENT)) $(if $(RUN),--run $(RUN)) $(ARGS)
 
 ablate-vae: $(STAMP)
-	$(PY) -m mjx_loco.vae.ablation --preset $(PRESET) $(if $(RUN),--run $(RUN)) $(ARGS)
+	$(PY) -m mjx_loco.vae.ablation --preset $(PRESET) $(if $(RUN),--run $(RUN)) $(if $(GROUP),--group $(GROUP)) $(if $(DOCS),--docs $(DOCS)) $(ARGS)
 
 bench-qp: $(STAMP)
 	$(PY) -m mjx_loco.bench.qp $(ARGS)
@@ -46,7 +50,7 @@ bench-qp: $(STAMP)
 bench-vae: $(STAMP)
 	$(PY) -m mjx_loco.bench.vae $(ARGS)
 
-bench: bench-qp bench-vae
+bench: bench-qp bench-vae bench-env
 
 clean:
 	rm -rf runs/smoke* .pytest_cache
@@ -56,12 +60,15 @@ clean:
 walk-demo: $(STAMP)
 	$(PY) -m mjx_loco.walk_demo --preset $(if $(filter default,$(PRESET)),smoke,$(PRESET)) $(if $(RUN),--run $(RUN)) $(ARGS)
 
-# make video [RUN=dir] [ARGS="--family hills"]: MP4 + docs/walk_strip.png. MUJOCO_GL=egl on a GPU host;
-# otherwise OSMesa, installing Debian's libosmesa6 when it is missing.
+# make video [RUN=dir] [ARGS="--family hills"]: MP4 + docs/walk_strip.png. video.py picks the GL backend
+# itself (MUJOCO_GL if set, else egl, then osmesa) and says what to install when none works;
+# Unless MUJOCO_GL=egl, it first installs Debian's libosmesa6 when missing (`make install-osmesa`).
 video: $(STAMP)
-	@if [ "$${MUJOCO_GL:-osmesa}" = osmesa ] && ! dpkg -s libosmesa6 >/dev/null 2>&1; then \
-		apt-get update && apt-get install -y libosmesa6; fi
-	MUJOCO_GL=$${MUJOCO_GL:-osmesa} $(PY) -m mjx_loco.video --force --strip docs/walk_strip.png $(if $(RUN),--out $(RUN)) $(ARGS)
+	@if [ "$${MUJOCO_GL:-}" != egl ]; then $(MAKE) -s install-osmesa; fi
+	$(PY) -m mjx_loco.video --force --strip docs/walk_strip.png $(if $(RUN),--out $(RUN)) $(ARGS)
+
+install-osmesa:
+	@dpkg -s libosmesa6 >/dev/null 2>&1 || (apt-get update && apt-get install -y libosmesa6)
 
 # make bench-env [ARGS="--quick"]: controlled env vs bare MJX physics at 1024/4096/8192 envs
 bench-env: $(STAMP)

@@ -22,7 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def smoke_cfg(tmp_path_factory):
-    return train.preset("smoke", {"cache_dir": str(tmp_path_factory.mktemp("vae_cache"))})
+    # session-wide cache dir: test_vae_cli.py uses the same smoke dataset
+    return train.preset("smoke", {"cache_dir": str(tmp_path_factory.getbasetemp() / "vae_dataset_cache")})
 
 
 @pytest.fixture(scope="module")
@@ -32,14 +33,17 @@ def smoke_data(smoke_cfg):
 
 @pytest.fixture(scope="module")
 def trained(smoke_cfg, smoke_data, tmp_path_factory):
-    """A 3-epoch smoke run; (run dir, metrics, initial held-out losses of the untrained net)."""
-    cfg = train.replace_config(smoke_cfg, {"epochs": 3})
+    """A 4-epoch smoke run (60 Adam steps); (run dir, metrics, initial held-out losses of the untrained net)."""
+    cfg = train.replace_config(smoke_cfg, {"epochs": 4})
     run = tmp_path_factory.mktemp("vae_run")
     # held-out loss of the freshly initialised network (same init key as train_and_evaluate)
-    k_init, _, k_eval = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
+    k_init, k_train, k_eval = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
     p0 = M.init_params(cfg.vae, k_init)
-    held = train.to_device(smoke_data.held, cfg.vae)
-    initial = np.asarray(jax.jit(train.make_evaluate(cfg, len(smoke_data.held)))(p0, *held, k_eval))
+    state = train.TrainState(params=p0, opt_state=train.make_optimizer(cfg).init(p0))
+    tr_dev, held = train.to_device(smoke_data.train, cfg.vae), train.to_device(smoke_data.held, cfg.vae)
+    # the run's own compiled evaluation (train_and_evaluate reuses both compiled functions)
+    _, (eval_fn, _) = train.compiled_fns(cfg, state, tr_dev, held, k_train)
+    initial = np.asarray(eval_fn(p0, *held, k_eval))
     metrics = train.train_and_evaluate(cfg, run, data=smoke_data)
     return run, metrics, initial
 
@@ -116,6 +120,8 @@ def test_convs_are_stride2_padding1_and_decoder_mirrors_to_20x40(impl):
 
 
 def test_conv_impls_give_the_same_network():
+    # "auto" picks the im2col/matmul form on CPU and GPU (measured faster on both; model.AUTO_IMPL)
+    assert M._impl(M.VAEConfig()) == "matmul" and M.AUTO_IMPL["gpu"] == M.AUTO_IMPL["cuda"] == "matmul"
     cfg_l, cfg_m = M.VAEConfig(conv_impl="lax", history=4), M.VAEConfig(conv_impl="matmul", history=4)
     p = M.init_params(cfg_l, jax.random.PRNGKey(0))
     x = jax.random.normal(jax.random.PRNGKey(1), (5, 20, 40, 4))
@@ -184,10 +190,11 @@ def test_unknown_preset_and_batch_larger_than_dataset(smoke_cfg):
 def test_tiny_training_lowers_heldout_loss_and_writes_run_dir(trained):
     run, metrics, initial = trained
     ep = metrics["epochs"]
-    assert [e["epoch"] for e in ep] == [1, 2, 3] and metrics["finished"]
+    assert [e["epoch"] for e in ep] == [1, 2, 3, 4] and metrics["finished"]
     final = ep[-1]["heldout"]
     assert np.all(np.isfinite([final[k] for k in ("total", "recon", "kl", "recon_mu")]))
-    # untrained: recon ~ the normalised maps' variance; 3 smoke epochs must at least halve it
+    # untrained: recon ~ the normalised maps' variance (0.78); 60 steps must at least halve it
+    # (measured on this CPU: 0.74, 0.51, 0.44, 0.30 after epochs 1-4)
     assert final["recon"] < 0.5 * initial[1], (final, initial)
     assert final["total"] < 0.5 * initial[0]
     saved = json.loads((run / "metrics.json").read_text())
@@ -197,7 +204,7 @@ def test_tiny_training_lowers_heldout_loss_and_writes_run_dir(trained):
     assert cfgd["train"]["vae"]["latent"] == 16 and cfgd["dataset"]["maps_per_family"] == 60
     assert list((run / "tb").glob("events.out.tfevents.*"))
     assert (run / "reconstructions.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert C.latest_epoch(run / "checkpoints") == 3
+    assert C.latest_epoch(run / "checkpoints") == 4
 
 
 def test_checkpoint_reloads_identically_in_a_fresh_process(trained, smoke_data, tmp_path):
@@ -232,7 +239,7 @@ def test_missing_and_corrupt_checkpoints_are_one_line_usage_errors(trained, tmp_
 
     bad = tmp_path / "bad"
     shutil.copytree(run, bad)
-    for f in (bad / "checkpoints" / "3" / "params").rglob("*"):
+    for f in (bad / "checkpoints" / "4" / "params").rglob("*"):
         if f.is_file() and f.parent.name == "d":
             f.write_bytes(f.read_bytes()[:10])
     with pytest.raises(UsageError, match="corrupt checkpoint") as e:

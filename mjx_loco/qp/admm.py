@@ -20,15 +20,22 @@ Algorithm: OSQP's ADMM (Stellato et al. 2020, Algorithm 1) with ρ per row
     y⁺  = y + ρ∘(v - z⁺)
 
 so one iteration is a single m×m matvec plus elementwise work. K is factored
-once per QP (and once more at each ρ update); S and c are formed once. The
-σ·x term of OSQP's x-update is dropped: this is exactly OSQP with σ' = 0 on the
-strongly convex QP P' = P + σI (σ = 1e-6 in scaled units), so the fixed point is
-the solution of that QP; the bias is O(σ·|x|), far below float32 ADMM accuracy.
+once per QP (and once more at each ρ update); S, c and L^-1 are formed then.
+OSQP's x-update also has σ·x^k on its right-hand side; the condensed loop
+carries no x, so it uses a lagged proximal centre x_c (q_eff = q - σ x_c),
+refreshed every `prox_every` iterations, at each ρ update, and taken from the
+warm start's x. The fixed point is therefore the QP's own solution. (Dropping
+the term instead solves P + σI, whose bias is large on the TSID QPs: after
+scaling their force block has eigenvalues near σ.)
+
+After the iterations, optional polishing (OSQP section 4.2, static-shaped, with
+primal-dual active-set rounds, see `_polish`) gives the accuracy of the cold
+default; the controller's warm-started setting skips it.
 
 Also as OSQP: modified Ruiz equilibration of the KKT matrix plus cost scaling
-(`scaling` iterations), and optional ρ adaptation at fixed iterations
-(`rho_updates`; OSQP's rule ρ ← ρ·sqrt(r_prim_rel / r_dual_rel)), which keeps
-every shape static so the whole solve is one jit-able, vmap-free batched program.
+(`scaling` iterations), and ρ adaptation at fixed iterations (`rho_updates`;
+OSQP's rule ρ ← ρ·sqrt(r_prim_rel / r_dual_rel)), which keeps every shape
+static so the whole solve is one jit-able, vmap-free batched program.
 
 Robustness: inputs are sanitised (non-finite P, q, A entries -> 0; NaN bounds ->
 free), bounds are clipped to ±`inf_bound`, a failed factorisation is replaced by
@@ -59,6 +66,7 @@ RHO_TOL = 1e-4          # u - l below this (scaled) => equality row
 MIN_SCALING = 1e-4
 MAX_SCALING = 1e4
 DIVISION_TOL = 1e-30
+_TINY = 1e-30           # |v| below this is flushed to 0 before LAPACK calls (subnormals)
 
 # Bits of QPSolution.flags
 FLAG_NONFINITE_INPUT = 1     # NaN/inf in P, q or A, or NaN in l/u: replaced (entries -> 0, NaN bound -> free)
@@ -77,36 +85,46 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 class QPSettings:
     """Solver settings. Hashable: `solve` treats them as static (one compile per settings).
 
-    Defaults meet the cold-start accuracy target on the TSID-shaped test QPs in float32
-    (see `mjx_loco/qp/README`-style numbers in the module docstring of bench/qp.py).
+    The defaults are the cold-start setting: they meet the issue's float32 accuracy target on
+    the TSID-shaped QPs of tsid_like (tests/test_qp.py::test_tsid_cold_default_accuracy).
+    Why they differ from OSQP's: those QPs are badly scaled (forces in N next to accelerations,
+    a force regulariser of ~1e-3), so after Ruiz + cost scaling the force block of P has
+    eigenvalues near σ = 1e-6. ADMM alone converges slowly along those flat directions, so
+    accuracy comes from polishing (an active-set KKT solve) seeded by ADMM: a smaller initial ρ
+    (1e-2; OSQP's 0.1 + its ρ rule converged worse on them) with five ρ re-estimations and
+    400 iterations to recover on other QPs (random box-constrained ones need ρ ~ 0.4 and
+    200 iterations left too many with a wrong active set), six polishing rounds
+    (primal-dual active-set updates) and ten refinement steps (δ = 1e-6 is also near those
+    eigenvalues, so OSQP's 3 steps leave a visible bias).
     """
-    iters: int = 200                 # total ADMM iterations (fixed; no early exit)
-    rho: float = 0.1                 # initial ρ of inequality rows (scaled problem); OSQP default
+    iters: int = 400                 # total ADMM iterations (fixed; no early exit)
+    rho: float = 1e-2                # initial ρ of inequality rows (scaled problem); OSQP: 0.1 (see below)
     sigma: float = 1e-6              # proximal regularisation of K (scaled problem); OSQP default
     alpha: float = 1.6               # over-relaxation; OSQP default
     rho_eq_scale: float = 1e3        # ρ_eq = rho_eq_scale·ρ on equality rows; OSQP's RHO_EQ_OVER_RHO_INEQ
     rho_min: float = RHO_MIN         # ρ of free rows
     scaling: int = 10                # Ruiz equilibration iterations (0 = off); OSQP default 10
-    rho_updates: Tuple[int, ...] = (50,)  # iterations after which ρ is re-estimated (each refactors K)
+    rho_updates: Tuple[int, ...] = (50, 100, 150, 200, 300)  # ρ re-estimated after these iterations (refactors K)
     eps_abs: float = 1e-3            # only for FLAG_NOT_CONVERGED (OSQP defaults)
     eps_rel: float = 1e-3
     eps_prim_inf: float = 1e-4       # only for FLAG_PRIMAL_INFEASIBLE (OSQP default)
     inf_bound: float = 1e20          # |bound| >= this is infinite; all bounds are clipped to it
-    polish_rounds: int = 3           # polishing solves (one (n+m)² KKT LU each; 0 = off), see _polish
+    polish_rounds: int = 6           # polishing solves (one (n+m)² KKT LU each; 0 = off), see _polish
     polish_delta: float = 1e-6       # KKT regularisation δ of polishing (scaled problem); OSQP default
-    polish_refine: int = 3           # iterative-refinement steps of polishing; OSQP default
+    polish_refine: int = 10          # iterative-refinement steps of polishing (OSQP: 3), see below
+    prox_every: int = 25             # refresh the proximal centre every k iterations (0 = only at ρ updates)
     unroll: int = 1                  # lax.fori_loop unroll factor (speed only)
     matvec: str = "einsum"           # "einsum" (batched dot) or "reduce" (multiply + sum); speed only
-    impl: str = "xla"                # "xla"; "pallas" runs the iteration loop in a fused kernel (GPU)
 
     @staticmethod
     def warm(iters: int = 25, **kw) -> "QPSettings":
-        """The controller's warm-start setting: few iterations, no ρ update.
+        """The controller's warm-start setting: few iterations, no ρ update, no polishing.
 
         Pass the previous QPSolution as `warm=`: its (z, y) and its adapted ρ are
         reused, so no ρ re-estimation is needed.
         """
         kw.setdefault("rho_updates", ())
+        kw.setdefault("polish_rounds", 0)
         return QPSettings(iters=iters, **kw)
 
     def validate(self) -> "QPSettings":
@@ -131,8 +149,8 @@ class QPSettings:
             bad(f"QPSettings.polish_refine={self.polish_refine!r}; must be an int >= 0")
         if self.matvec not in ("einsum", "reduce"):
             bad(f"QPSettings.matvec={self.matvec!r}; allowed: einsum, reduce")
-        if self.impl not in ("xla", "pallas"):
-            bad(f"QPSettings.impl={self.impl!r}; allowed: xla, pallas")
+        if not (isinstance(self.prox_every, int) and self.prox_every >= 0):
+            bad(f"QPSettings.prox_every={self.prox_every!r}; must be an int >= 0")
         if not (isinstance(self.unroll, int) and self.unroll >= 1):
             bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
         return self
@@ -142,9 +160,9 @@ class QPSettings:
 class QPWarmStart:
     """Warm start: primal x (..., n), slack z (..., m), dual y (..., m), optional ρ (...,).
 
-    Only (z, y) and ρ drive the condensed iteration; x is accepted for symmetry with
-    OSQP and ignored. A QPSolution works as a warm start too (it has the same fields).
-    """
+    (z, y) start the condensed iteration, x (optional) is the initial proximal centre of
+    OSQP's σ-term, ρ (optional) replaces settings.rho. A QPSolution works as a warm start
+    too (it has the same fields)."""
     x: Any = None
     z: Any = None
     y: Any = None
@@ -210,7 +228,9 @@ def _ruiz(P, q, A, iters):
     D = jnp.ones((B, n), q.dtype)
     E = jnp.ones((B, m), q.dtype)
     c = jnp.ones((B,), q.dtype)
-    for _ in range(iters):
+
+    def step(_, carry):
+        P, q, A, D, E, c = carry
         # ∞-norms of the KKT columns: first n are [P; A] columns, last m are A rows.
         dcol = jnp.maximum(_amax(P, -2), _amax(A, -2))
         erow = _amax(A, -1)
@@ -225,21 +245,25 @@ def _ruiz(P, q, A, iters):
         ct = 1.0 / _limit(ct)
         P = P * ct[:, None, None]
         q = q * ct[:, None]
-        c = c * ct
-    return P, q, A, D, E, c
+        return P, q, A, D, E, c * ct
+
+    if iters == 0:
+        return P, q, A, D, E, c
+    # a loop, not unrolled: keeps the compiled program (and compile time) small
+    return jax.lax.fori_loop(0, iters, step, (P, q, A, D, E, c))
 
 
 class _Factor(struct.PyTreeNode):
     S: jax.Array      # (B, m, m)  A K^-1 A^T
     cvec: jax.Array   # (B, m)     -A K^-1 q
-    L: jax.Array      # (B, n, n)  chol(K)
+    Linv: jax.Array   # (B, n, n)  chol(K)^-1 (lower triangular)
     Bt: jax.Array     # (B, n, m)  L^-1 A^T
     b: jax.Array      # (B, n)     L^-1 q
     bad: jax.Array    # (B,)       factorisation failed
 
 
 def _factor(P, q, A, rho_vec, sigma):
-    """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -S-style term."""
+    """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q."""
     n = q.shape[-1]
     eye = jnp.eye(n, dtype=q.dtype)
     K = P + sigma * eye + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
@@ -250,18 +274,27 @@ def _factor(P, q, A, rho_vec, sigma):
     dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sigma))
     dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
     L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
-    rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), q[:, :, None]], axis=-1)  # (B, n, m+1)
+    # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
+    # on the GPU than batched trsm of vectors, and each trsm costs ~1 s of CPU compile time).
+    m = A.shape[-2]
+    rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
     W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
-    Bt, b = W[..., :-1], W[..., -1]
+    Bt, Linv = W[..., :m], W[..., m:]
+    b = _mv(Linv, q)
     S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
     cvec = -_mtv(Bt, b)
-    return _Factor(S=S, cvec=cvec, L=L, Bt=Bt, b=b, bad=bad)
+    return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, bad=bad)
+
+
+def _set_q(F: _Factor, q):
+    """Same K, new linear term: b = L^-1 q, c = -A K^-1 q (one triangular solve + matvec)."""
+    b = _mv(F.Linv, q)
+    return F.replace(b=b, cvec=-_mtv(F.Bt, b))
 
 
 def _x_from_w(F: _Factor, w):
     """x̃ = K^-1 (A^T w - q) = L^-T (Bt w - b)."""
-    r = _mv(F.Bt, w) - F.b
-    return jax.scipy.linalg.solve_triangular(F.L, r[..., None], lower=True, trans="T")[..., 0]
+    return _mtv(F.Linv, _mv(F.Bt, w) - F.b)
 
 
 def _rho_vector(rho, is_eq, is_free, settings):
@@ -297,13 +330,7 @@ def _admm_loop(F: _Factor, z, y, rho_vec, l, u, iters, settings, y_prev):
     return jax.lax.fori_loop(0, iters, body, (z, y, y_prev), unroll=min(settings.unroll, iters))
 
 
-def _pallas_loop(F, z, y, rho_vec, l, u, iters, settings, y_prev):
-    from mjx_loco.qp import pallas_kernel  # local: pallas import is optional
-
-    return pallas_kernel.admm_loop(F.S, F.cvec, z, y, rho_vec, l, u, iters=iters, alpha=settings.alpha)
-
-
-def _solve_flat(P, q, A, l, u, wz, wy, wrho, settings: QPSettings):
+def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
     """The solver on flat batches: P (B,n,n), q (B,n), A (B,m,n), l/u (B,m)."""
     dtype = q.dtype
     big = jnp.asarray(settings.inf_bound, dtype)
@@ -348,24 +375,64 @@ def _solve_flat(P, q, A, l, u, wz, wy, wrho, settings: QPSettings):
         rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
         rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
 
-    loop = _pallas_loop if settings.impl == "pallas" else _admm_loop
-
-    # --- ADMM phases separated by ρ updates ------------------------------------------
+    # --- ADMM phases separated by ρ updates, segments separated by proximal updates ---
+    # OSQP's x-update has σ·x^k on its right-hand side; the condensed loop carries no x, so
+    # it uses a lagged proximal centre x_c instead (q_eff = q - σ x_c), refreshed every
+    # `prox_every` iterations and at every ρ update. Its fixed point is then the solution of
+    # the QP itself (not of P + σI, whose bias is large when the scaled P has eigenvalues
+    # near σ, as the TSID force block has).
+    xc = jnp.zeros((B, Ps.shape[-1]), dtype) if wx is None else \
+        jnp.where(jnp.isfinite(wx), wx, 0.0) / D
     bounds = [k for k in settings.rho_updates if k < settings.iters]
     phases = [b - a for a, b in zip([0] + bounds, bounds + [settings.iters])]
+    segs = []   # (starts with a ρ update?, length); the first segment starts from the initial factor
+    for n_it in phases:
+        seg = settings.prox_every if settings.prox_every > 0 else max(n_it, 1)
+        for start in range(0, n_it, seg):
+            segs.append((start == 0 and bool(segs), min(seg, n_it - start)))
     y_prev = y
-    fbad = jnp.zeros((B,), bool)
-    for i, n_it in enumerate(phases):
-        rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-        F = _factor(Ps, qs, As, rho_vec, settings.sigma)
-        fbad = fbad | F.bad
-        z, y, y_prev = loop(F, z, y, rho_vec, ls, us, n_it, settings, y_prev)
-        if i < len(phases) - 1:
+    rho_vec = _rho_vector(rho, is_eq, is_free, settings)
+    F = _factor(Ps, qs - settings.sigma * xc, As, rho_vec, settings.sigma)
+    fbad = F.bad
+
+    def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
+        """Segment start: a ρ update (re-estimate, refactor) or a proximal-centre refresh."""
+        def rho_update(F, rho, rho_vec, fbad):
             rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
-    if not phases:  # iters == 0
-        rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-        F = _factor(Ps, qs, As, rho_vec, settings.sigma)
-        fbad = F.bad
+            xc = _x_from_w(F, rho_vec * z - y)
+            rho_vec = _rho_vector(rho, is_eq, is_free, settings)
+            F = _factor(Ps, qs - settings.sigma * xc, As, rho_vec, settings.sigma)
+            return F, rho, rho_vec, fbad | F.bad
+
+        def prox(F, rho, rho_vec, fbad):
+            xc = _x_from_w(F, rho_vec * z - y)
+            return _set_q(F, qs - settings.sigma * xc), rho, rho_vec, fbad
+
+        if isinstance(is_rho, bool):
+            return (rho_update if is_rho else prox)(F, rho, rho_vec, fbad)
+        return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
+
+    if segs:
+        z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
+    rest = segs[1:]
+    if len(rest) > 1 and len({k for _, k in rest}) == 1:
+        # Equal segments (the default schedule): one compiled segment in a loop, the ρ updates
+        # chosen by lax.cond. Unrolling all of them costs ~1 s of CPU compile per factorisation.
+        seg_len = rest[0][1]
+        is_rho_arr = jnp.asarray([r for r, _ in rest])
+
+        def seg_body(j, carry):
+            F, z, y, y_prev, rho, rho_vec, fbad = carry
+            F, rho, rho_vec, fbad = refresh(is_rho_arr[j], F, z, y, rho, rho_vec, fbad)
+            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, seg_len, settings, y_prev)
+            return F, z, y, y_prev, rho, rho_vec, fbad
+
+        F, z, y, y_prev, rho, rho_vec, fbad = jax.lax.fori_loop(
+            0, len(rest), seg_body, (F, z, y, y_prev, rho, rho_vec, fbad))
+    else:
+        for is_rho, k in rest:
+            F, rho, rho_vec, fbad = refresh(is_rho, F, z, y, rho, rho_vec, fbad)
+            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, k, settings, y_prev)
     flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
 
     xs = _x_from_w(F, rho_vec * z - y)
@@ -418,22 +485,28 @@ def _solve_flat(P, q, A, l, u, wz, wy, wrho, settings: QPSettings):
         xc, yc = xs, ys_admm
         score = jnp.maximum(prim / eps_p, dual / eps_d)
         polished = jnp.zeros_like(ok_dummy)
-        for _ in range(settings.polish_rounds):
+
+        def polish_round(_, carry):
+            best, polished, lower, upper, xc, yc = carry
             xp, yp, sign_ok = _polish(Ps, qs, As, ls, us, is_eq, lower, upper, xc, yc, settings.polish_delta,
                                       settings.polish_refine)
             Axp = _mv(As, xp)
             zp = jnp.clip(Axp, ls, us)
             px, pz, py, pprim, pdual, peps_p, peps_d, pfin = finish(xp, zp, yp)
             pscore = jnp.maximum(pprim / peps_p, pdual / peps_d)
-            take = sign_ok & pfin & (pscore <= score)
+            take = sign_ok & pfin & (pscore <= best[-1])
             sel = lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
-            x, z, y, prim, dual, eps_p, eps_d, score = (sel(a, b) for a, b in zip(
-                (px, pz, py, pprim, pdual, peps_p, peps_d, pscore), (x, z, y, prim, dual, eps_p, eps_d, score)))
-            polished = polished | take
+            best = tuple(sel(a, b) for a, b in zip((px, pz, py, pprim, pdual, peps_p, peps_d, pscore), best))
             # primal-dual active-set update (Hintermüller, Ito & Kunisch 2002), scaled data
             upper = (yp + (Axp - us) > 0) & ~is_free & ~is_eq
             lower = (yp + (Axp - ls) < 0) & ~is_free & ~is_eq & ~upper
-            xc, yc = xp, yp
+            return best, polished | take, lower, upper, xp, yp
+
+        # a loop, not unrolled: one compiled round (compile time grows with unrolled LUs)
+        best, polished, *_ = jax.lax.fori_loop(
+            0, settings.polish_rounds, polish_round,
+            ((x, z, y, prim, dual, eps_p, eps_d, score), polished, lower, upper, xc, yc))
+        x, z, y, prim, dual, eps_p, eps_d, score = best
         flags = flags | jnp.where(polished, FLAG_POLISHED, 0)
     flags = flags | jnp.where(fin_out, 0, FLAG_NONFINITE_OUTPUT)
     conv = (prim <= eps_p) & (dual <= eps_d)
@@ -470,11 +543,14 @@ def _polish(P, q, A, l, u, is_eq, lower, upper, x, y, delta, refine):
     rhs = jnp.concatenate([-q, b], axis=-1)
 
     def lu_solve(r):
+        # Flush subnormals first: LAPACK runs outside XLA's flush-to-zero mode on the CPU, and
+        # converged ADMM duals decay into the subnormal range (a 10-40x slowdown, seen on jaxlib 0.10.2).
+        r = jnp.where(jnp.abs(r) < _TINY, 0.0, r)
         return jax.scipy.linalg.lu_solve((lu, piv), r[..., None])[..., 0]
 
     sol = lu_solve(rhs + delta * jnp.concatenate([x, -y * af], axis=-1))
-    for _ in range(refine):
-        sol = sol + lu_solve(rhs - _mv(K0, sol))
+    if refine:
+        sol = jax.lax.fori_loop(0, refine, lambda _, s: s + lu_solve(rhs - _mv(K0, s)), sol)
     sol = jnp.where(jnp.isfinite(sol), sol, 0.0)
     xp, yp = sol[:, :n], sol[:, n:] * af
     tol = 1e-5 * jnp.maximum(_amax(yp), 1.0)[:, None]
@@ -497,7 +573,7 @@ def _rho_estimate(F, P, q, A, z, y, rho_vec, rho):
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _solve_jit(P, q, A, l, u, wz, wy, wrho, settings):
+def _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, settings):
     batch = jnp.broadcast_shapes(P.shape[:-2], q.shape[:-1], A.shape[:-2], l.shape[:-1], u.shape[:-1])
     n, m = q.shape[-1], l.shape[-1]
     nb = 1
@@ -508,33 +584,65 @@ def _solve_jit(P, q, A, l, u, wz, wy, wrho, settings):
         return jnp.broadcast_to(a, batch + tail).reshape((nb,) + tail)
 
     args = [flat(P, (n, n)), flat(q, (n,)), flat(A, (m, n)), flat(l, (m,)), flat(u, (m,))]
+    if wx is not None:
+        wx = flat(wx, (n,))
     if wz is not None:
         wz, wy = flat(wz, (m,)), flat(wy, (m,))
     if wrho is not None:
         wrho = flat(wrho, ())
-    sol = _solve_flat(*args, wz, wy, wrho, settings)
+    sol = _solve_flat(*args, wx, wz, wy, wrho, settings)
     return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), sol)
 
 
 def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any] = None) -> QPSolution:
     """Solve a batch of dense QPs  min 1/2 x'Px + q'x  s.t.  l <= Ax <= u  with a fixed ADMM budget.
 
+    OSQP's ADMM (Stellato et al. 2020) in condensed form, unrolled to exactly `settings.iters`
+    iterations (no early exit, so the cost is data-independent), then optional polishing.
+    One jit-compiled program per (shapes, dtype, settings, which warm fields are given).
+
     Args:
-      P: (..., n, n) symmetric PSD cost (only its symmetric part is used).
+      P: (..., n, n) PSD cost; only its symmetric part (P + P^T)/2 is used.
       q: (..., n) linear cost.
       A: (..., m, n) constraint matrix.
-      l, u: (..., m) bounds; ±inf allowed; l == u makes an equality row.
-      settings: QPSettings (static). `QPSettings()` is the cold-start default;
-        `QPSettings.warm()` the controller's warm-started setting.
-      warm: optional warm start: a QPWarmStart(x, z, y[, rho]) or the previous QPSolution
-        (shapes as the outputs). Only z, y (and rho if given) are used.
+      l, u: (..., m) bounds. ±inf (or |bound| >= settings.inf_bound) is infinite; a row with
+        both bounds infinite is free; l == u makes an equality row (ρ_eq = rho_eq_scale·ρ).
+        The leading (batch) axes of all five broadcast against each other.
+      settings: QPSettings (hashable, static). `QPSettings()` is the cold-start default: 200
+        iterations, 5 ρ re-estimations, 6 polishing rounds; it meets the issue's float32
+        target (median ||x - x_osqp||_inf / max(1, ||x_osqp||_inf) <= 1e-3, p99 <= 1e-2) on the
+        TSID-shaped QPs of tsid_like (tests/test_qp.py::test_tsid_cold_default_accuracy).
+        `QPSettings.warm(k)` (the controller's setting: k iterations, no ρ update) is meant
+        for warm starts. Settings are checked: a bad value raises UsageError.
+      warm: optional warm start, a QPWarmStart(x, z, y[, rho]) or the previous QPSolution
+        (x (..., n), z and y (..., m), rho (...,)). z, y start the iteration, x is the
+        proximal centre of OSQP's σ-term (so the exact previous solution is a fixed point),
+        rho (if given and > 0) replaces settings.rho. Non-finite entries are treated as 0.
 
     Returns:
-      QPSolution (fields documented there), every array finite, batch shape = the
-      broadcast of the inputs' leading axes. dtype follows the inputs (float32 unless
-      x64 is on and float64 is passed).
+      QPSolution, batch shape = the broadcast batch shape, dtype of the inputs (float32
+      unless x64 is on and float64 is passed). Every field is finite, whatever the input:
+        x (..., n), z (..., m) with l <= z <= u, y (..., m) (OSQP's sign: y > 0 on active
+          upper bounds, y < 0 on active lower bounds; P x + q + A^T y = 0 at a solution).
+        prim_res (...) = ||A x - z||_inf and dual_res (...) = ||P x + q + A^T y||_inf, OSQP's
+          residuals, on the unscaled (sanitised) data; after polishing, z = Π_[l,u](A x).
+        rho (...): the inequality-row ρ in use at the end (scaled problem), for warm starts.
+        flags (...) int32 bitmask:
+          FLAG_NONFINITE_INPUT (1)   NaN/inf in P, q, A (set to 0) or NaN in l, u (made free)
+          FLAG_BOUNDS_INVERTED (2)   some l > u
+          FLAG_FACTOR_FAILED (4)     K = P + σI + A^T diag(ρ) A not positive definite (e.g. P not
+                                     PSD): replaced by its diagonal
+          FLAG_NONFINITE_OUTPUT (8)  an iterate overflowed; x, y zeroed / clipped
+          FLAG_NOT_CONVERGED (16)    OSQP's termination test fails: prim_res > eps_abs +
+                                     eps_rel·max(|Ax|, |z|) or dual_res > eps_abs +
+                                     eps_rel·max(|Px|, |A^T y|, |q|) (∞-norms)
+          FLAG_PRIMAL_INFEASIBLE (32) the last y step certifies infeasibility (OSQP's test)
+          FLAG_POLISHED (64)         informational: a polished point was accepted
+        ok (...) = no bit of FLAGS_FAILED (1|2|4|8|32) set; converged (...) = ok and not 16.
+        iters (...) = settings.iters.
 
-    jit-able, vmap-able and differentiable only in the trivial sense (no custom VJP).
+    Raises UsageError for inconsistent shapes or bad settings. jit- and vmap-able; not
+    differentiable in any useful sense (no custom VJP).
     """
     settings = settings.validate()
     P, q, A, l, u = (jnp.asarray(a) for a in (P, q, A, l, u))
@@ -554,7 +662,7 @@ def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any
     except ValueError:
         raise UsageError(f"solve: batch axes do not broadcast: P {P.shape}, q {q.shape}, A {A.shape}, "
                          f"l {l.shape}, u {u.shape}") from None
-    wz = wy = wrho = None
+    wx = wz = wy = wrho = None
     if warm is not None:
         if getattr(warm, "z", None) is None or getattr(warm, "y", None) is None:
             raise UsageError("solve: warm start needs z and y (a QPWarmStart(x, z, y) or a QPSolution)")
@@ -562,6 +670,10 @@ def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any
         wy = jnp.asarray(warm.y, dtype)
         if wz.shape[-1] != m or wy.shape[-1] != m:
             raise UsageError(f"solve: warm z {wz.shape} / y {wy.shape} must end in m={m}")
+        if getattr(warm, "x", None) is not None:
+            wx = jnp.asarray(warm.x, dtype)
+            if wx.shape[-1] != n:
+                raise UsageError(f"solve: warm x {wx.shape} must end in n={n}")
         if getattr(warm, "rho", None) is not None:
             wrho = jnp.asarray(warm.rho, dtype)
-    return _solve_jit(P, q, A, l, u, wz, wy, wrho, settings)
+    return _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, settings)

@@ -81,7 +81,7 @@ def numpy_admm(P, q, A, l, u, iters, rho=0.1, sigma=1e-6, alpha=1.6, rho_eq_scal
     Kinv = np.linalg.inv(K)
     S = A @ Kinv @ A.T
     c = -A @ Kinv @ q
-    z = np.zeros(m) if z0 is None else np.clip(np.asarray(z0, np.float64), l, u)
+    z = np.clip(np.zeros(m) if z0 is None else np.asarray(z0, np.float64), l, u)   # as admm: z0 in [l, u]
     y = np.zeros(m) if y0 is None else np.asarray(y0, np.float64)
     for _ in range(iters):
         zt = S @ (r * z - y) + c

@@ -162,7 +162,9 @@ def restore(path: str | Path, opt_state_target: Any = None) -> tuple[int, dict, 
     ocp = _ocp()
     try:
         cfg = config_from_dict(M.VAEConfig, meta["vae"]).validate()
-        target = M.init_params(cfg, jax.random.PRNGKey(0))
+        # abstract target (shapes, dtypes, the default device): nothing to compute or compile
+        dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=dev), M.param_shapes(cfg))
         items = dict(params=ocp.args.StandardRestore(target))
         if opt_state_target is not None:
             items["opt_state"] = ocp.args.StandardRestore(opt_state_target)

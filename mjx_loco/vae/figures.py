@@ -112,7 +112,11 @@ def tsne_embed(z: np.ndarray, *, seed: int = 0, perplexity: float = 30.0) -> np.
 
     z = np.asarray(z, np.float64)
     perp = min(perplexity, max(5.0, (len(z) - 1) / 3.0))
-    return TSNE(n_components=2, perplexity=perp, init="pca", random_state=seed, n_jobs=-1).fit_transform(z)
+    # Barnes-Hut runs on OpenMP threads, which crawl on a busy CPU next to XLA's threads (seen: 75 ms
+    # per iteration for 60 points inside pytest); the exact O(N^2) method is plain numpy and cheap for small N.
+    method = "exact" if len(z) <= 500 else "barnes_hut"
+    return TSNE(n_components=2, perplexity=perp, init="pca", random_state=seed, method=method,
+                n_jobs=-1).fit_transform(z)
 
 
 def silhouettes(emb: np.ndarray, labels: np.ndarray, families: Sequence[str]) -> dict:
@@ -153,7 +157,8 @@ def tsne_plot(embeddings: Mapping[str, np.ndarray], labels: np.ndarray, families
     fig.suptitle(title or "t-SNE of held-out latents μ by terrain type (cf. Fig. 6)", fontsize=10)
     fig.tight_layout(rect=(0, 0.06, 1, 0.97))
     path = Path(path)
-    fig.savefig(path, dpi=dpi)
+    # 7 panels x ~2400 scattered points compress badly: at most 80 dpi keeps the PNG under ~150 KB
+    fig.savefig(path, dpi=min(dpi, 80))
     plt.close(fig)
     return path
 

@@ -131,10 +131,10 @@ def _precision(cfg: VAEConfig):
 #   matmul vs 1.74 ms with lax (cuDNN); at these tiny spatial sizes (20x40 -> 2x5) cuDNN's
 #   per-layer strided / input-dilated conv kernels cost more than one big GEMM per layer.
 # - cpu: matmul. XLA:CPU runs strided and input-dilated convs slowly (and slower again inside
-#   lax.scan); see CPU_STEP_MS below for the numbers measured on the 2-core dev box.
+#   lax.scan): on the shared 2-core dev box (jax 0.10.2), batch 256, m = 16, one step of an
+#   8-step epoch scan took 255 ms with matmul vs 3720 ms with lax (15x), same loss.
 # Other backends (TPU) were never measured: keep XLA's native conv there.
 AUTO_IMPL = {"gpu": "matmul", "cuda": "matmul", "cpu": "matmul"}
-CPU_STEP_MS = None  # filled in below with the measured numbers
 
 
 def _impl(cfg: VAEConfig) -> str:
@@ -296,16 +296,44 @@ def reparameterize(mu, logvar, eps):
     return mu + jnp.exp(0.5 * logvar) * eps
 
 
+def param_shapes(cfg: VAEConfig):
+    """The params pytree as ShapeDtypeStructs (traces the network once; compiles nothing)."""
+    x = jax.ShapeDtypeStruct((1, *cfg.map_shape, cfg.history), jnp.float32)
+    eps = jax.ShapeDtypeStruct((1, cfg.latent), jnp.float32)
+    return jax.eval_shape(lambda k, x, e: VAE(cfg).init(k, x, e)["params"], jax.random.PRNGKey(0), x, eps)
+
+
 def init_params(cfg: VAEConfig, key):
-    """Parameters for a (1, H, W, n) dummy batch (jitted: eager flax init compiles op by op)."""
-    return _init_jit(cfg, key)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _init_jit(cfg: VAEConfig, key):
-    x = jnp.zeros((1, *cfg.map_shape, cfg.history), jnp.float32)
-    eps = jnp.zeros((1, cfg.latent), jnp.float32)
-    return VAE(cfg).init(key, x, eps)["params"]
+    """Fresh params: every kernel lecun_normal (truncated normal, std sqrt(1 / fan_in), fan_in =
+    every axis but the last; flax's default for nn.Conv/Dense and the modules above), every bias
+    zero. Drawn with numpy on the host, seeded from the JAX key: XLA:CPU takes seconds to compile
+    each jax.random draw (measured on the 2-core box: 10 lecun_normal draws in one jit took 77 s,
+    and `VAE.init` under jit 7-20 s), while these few arrays cost milliseconds on the host."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(param_shapes(cfg))
+    try:
+        seed = np.asarray(jax.random.key_data(key)).astype(np.uint64).tolist()
+    except jax.errors.TracerArrayConversionError:  # traced (jit / eval_shape): the same init in JAX
+        init = nn.initializers.lecun_normal()
+        keys = jax.random.split(key, len(leaves))
+        return jax.tree_util.tree_unflatten(treedef, [
+            init(k, s.shape, jnp.float32) if jax.tree_util.keystr(p).endswith("['kernel']")
+            else jnp.zeros(s.shape, jnp.float32) for k, (p, s) in zip(keys, leaves)])
+    rng = np.random.default_rng(seed)
+    vals = []
+    for path, s in leaves:
+        shape = tuple(s.shape)
+        if jax.tree_util.keystr(path).endswith("['kernel']"):
+            fan_in = int(np.prod(shape[:-1]))
+            z = rng.standard_normal(shape)
+            bad = np.abs(z) > 2.0
+            while bad.any():  # truncate at 2 std by redrawing, as jax.random.truncated_normal
+                z[bad] = rng.standard_normal(int(bad.sum()))
+                bad = np.abs(z) > 2.0
+            # .87962566103423978 = std of a standard normal truncated to [-2, 2] (as flax's variance_scaling)
+            vals.append(jnp.asarray((z * np.sqrt(1.0 / fan_in) / 0.87962566103423978).astype(np.float32)))
+        else:
+            vals.append(jnp.zeros(shape, jnp.float32))
+    return jax.tree_util.tree_unflatten(treedef, vals)
 
 
 # ---------------------------------------------------------------- data layout / normalisation

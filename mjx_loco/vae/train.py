@@ -95,13 +95,13 @@ def preset(name: str, overrides: dict[str, Any] | None = None) -> TrainConfig:
     paper:   360k maps (60k per type), 40 epochs, batch 256 (section II-A/C). GPU.
     default: what `make train-vae` runs: 6 x 5000 maps, 12 epochs, batch 256; finishes on
              a 2-core CPU within ~15 min including data generation and the figure.
-    smoke:   6 x 60 maps, 2 epochs, batch 32: seconds on a CPU (tests).
+    smoke:   6 x 60 maps, 2 epochs, batch 16: seconds on a CPU (tests).
     """
     choice("preset", name, PRESETS)
     base = {
         "paper": TrainConfig(preset="paper"),
         "default": TrainConfig(preset="default", maps_per_family=5000, epochs=12),
-        "smoke": TrainConfig(preset="smoke", maps_per_family=60, epochs=2, batch_size=32,
+        "smoke": TrainConfig(preset="smoke", maps_per_family=60, epochs=2, batch_size=16,
                              eval_batch_size=256, checkpoint_every=1),
     }[name]
     return replace_config(base, overrides)

@@ -1,0 +1,314 @@
+"""Benchmark of the batched ADMM QP solver (issue 3). Not a test: it times, it does not assert.
+
+    python -m mjx_loco.bench.qp [--quick] [--batches 4096,8192,16384] [--out DIR]
+                                [--pool 1024] [--osqp-n 500] [--reps 5] [--warm-iters 25]
+                                [--accel-box] [--bandwidth GBPS]
+
+QPs: `--pool` TSID-shaped QPs from mjx_loco.qp.tsid_like.generate (MuJoCo C quantities of a
+12-joint biped; n = 30, m = 50, or m = 68 with --accel-box), tiled to each batch size (the
+GPU work does not depend on whether QPs repeat; accuracy is measured on the unique pool).
+
+For each batch size it reports, for
+  (a) cold: the solver's DEFAULT settings from a cold start, and
+  (b) warm: the controller's setting (mjx_loco.control.tsid.controller_qp_settings(iters)),
+      warm-started from the cold solution of a perturbed copy of each QP (q, l, u moved by
+      about 1 %: one millisecond of closed loop),
+QPs/s (median of `--reps` timed calls after block_until_ready; the first call, which
+compiles, is reported apart), median / p99 of ||x - x_osqp||_inf / max(1, ||x_osqp||_inf)
+against OSQP at eps 1e-9, the number of non-finite entries and the flag counts.
+OSQP (C, one CPU core, default eps 1e-3, cold) is timed on `--osqp-n` QPs of the same pool.
+
+The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
+few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the
+card's HBM bandwidth (small table by device name, or --bandwidth), says how close the
+iteration loop runs to the memory bound (the once-per-solve setup, Ruiz scaling, Cholesky,
+forming S and, cold, polishing, is not in that count).
+
+--quick: tiny pool and batches, 2 reps: a CPU smoke test (< 60 s).
+Writes DIR/qp_bench.json (default runs/bench-qp) after every batch size and prints a table last.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from mjx_loco.common import UsageError, check, cli_main, write_json
+
+# HBM bandwidth in bytes/s by device-name substring (vendor figures), most specific first.
+BANDWIDTH = (("H200", 4.8e12), ("H100 PCIe", 2.0e12), ("H100 NVL", 3.9e12), ("H100", 3.35e12),
+             ("A100-SXM4-80GB", 2.04e12), ("A100", 1.56e12), ("L40S", 0.864e12), ("RTX 4090", 1.008e12))
+
+
+class _ArgParser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(message)
+
+
+def _parse(argv):
+    p = _ArgParser(prog="python -m mjx_loco.bench.qp", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
+    p.add_argument("--batches", default=None, help="comma-separated batch sizes (default 4096,8192,16384)")
+    p.add_argument("--out", default="runs/bench-qp", help="directory for qp_bench.json")
+    p.add_argument("--pool", type=int, default=None, help="unique QPs generated (default 1024)")
+    p.add_argument("--osqp-n", type=int, default=None, help="QPs timed with OSQP (default 500)")
+    p.add_argument("--reps", type=int, default=None, help="timed calls per setting (default 5)")
+    p.add_argument("--warm-iters", type=int, default=25, help="controller ADMM iterations (default 25)")
+    p.add_argument("--warm-rho", type=float, default=None,
+                   help="override the warm start's rho (the controller uses TSIDConfig.qp_rho on its own QPs);"
+                        " default: keep the rho of the previous solution")
+    p.add_argument("--perturb", type=float, default=0.01, help="relative size of the q/l/u perturbation")
+    p.add_argument("--accel-box", action="store_true", help="add |qdd| <= 500 rows (m = 68)")
+    p.add_argument("--bandwidth", type=float, default=None, help="memory bandwidth in GB/s (default: table)")
+    p.add_argument("--matvec", default=None, choices=("einsum", "reduce"),
+                   help="QPSettings.matvec for both settings (speed only; default: the settings' own)")
+    p.add_argument("--unroll", type=int, default=None, help="QPSettings.unroll for both settings (speed only)")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    if a.batches is None:
+        a.batches = "8" if a.quick else "4096,8192,16384"
+    try:
+        a.batches = [int(s) for s in a.batches.split(",") if s.strip()]
+    except ValueError:
+        raise UsageError(f"--batches {a.batches!r}: need comma-separated positive integers") from None
+    check(len(a.batches) > 0 and all(b > 0 for b in a.batches), f"--batches {a.batches}: need positive integers")
+    a.pool = a.pool if a.pool is not None else (16 if a.quick else 1024)
+    a.osqp_n = a.osqp_n if a.osqp_n is not None else (16 if a.quick else 500)
+    a.reps = a.reps if a.reps is not None else (2 if a.quick else 5)
+    check(a.pool > 0, f"--pool {a.pool}: must be > 0")
+    check(a.osqp_n > 0, f"--osqp-n {a.osqp_n}: must be > 0")
+    check(a.reps > 0, f"--reps {a.reps}: must be > 0")
+    check(a.warm_iters >= 0, f"--warm-iters {a.warm_iters}: must be >= 0")
+    check(a.perturb >= 0, f"--perturb {a.perturb}: must be >= 0")
+    check(a.bandwidth is None or a.bandwidth > 0, f"--bandwidth {a.bandwidth}: must be > 0 (GB/s)")
+    return a
+
+
+def controller_settings(iters: int):
+    """The controller's warm-start QPSettings (mjx_loco.control.tsid), or the same thing built here
+    when the controller cannot be imported (it needs mujoco-mjx)."""
+    try:
+        from mjx_loco.control.tsid import controller_qp_settings
+
+        return controller_qp_settings(iters=iters), "mjx_loco.control.tsid.controller_qp_settings"
+    except ImportError:
+        from mjx_loco.qp import QPSettings
+
+        return QPSettings.warm(iters, polish_rounds=0), "QPSettings.warm(iters, polish_rounds=0) (tsid import failed)"
+
+
+def perturb(batch, rel: float, seed: int):
+    """q, l, u moved by about `rel` (relative, per entry); equality rows stay equalities, l <= u kept."""
+    rng = np.random.default_rng(seed)
+    P, q, A, l, u = batch.arrays
+    q2 = q * (1.0 + rel * rng.standard_normal(q.shape))
+    shift = rel * rng.standard_normal(l.shape)
+    fin_l, fin_u = np.isfinite(l), np.isfinite(u)
+    mag = np.maximum(np.where(fin_l, np.abs(l), 0.0), np.where(fin_u, np.abs(u), 0.0))
+    l2 = np.where(fin_l, l + shift * mag, l)
+    u2 = np.where(fin_u, u + shift * mag, u)
+    return type(batch)(P, q2, A, l2, u2, batch.variant)
+
+
+def floor_model(n: int, m: int, iters: int, prox_every: int) -> dict:
+    """Bytes and FLOPs of the condensed iteration loop per QP (float32)."""
+    # read S (m*m) + c, rho, l, u, z, y (6 m-vectors); write z, y (2 m-vectors)
+    bytes_iter = 4 * (m * m + 8 * m)
+    flops_iter = 2 * m * m + 12 * m
+    # a proximal refresh: x (two triangular solves n^2 each + B^T w n*m), c = -B^T b (n*m)
+    n_prox = (iters - 1) // prox_every if prox_every > 0 and iters > 0 else 0
+    return dict(bytes_per_iter=bytes_iter, flops_per_iter=flops_iter, iters=iters,
+                loop_bytes=bytes_iter * iters, loop_flops=flops_iter * iters + n_prox * (4 * n * n + 4 * n * m),
+                note="per QP, iteration loop only (S read once per iteration); setup not counted")
+
+
+def _bandwidth(device_name: str, override_gbps):
+    if override_gbps is not None:
+        return override_gbps * 1e9, "--bandwidth"
+    for key, bw in BANDWIDTH:
+        if key.lower() in device_name.lower():
+            return bw, f"table ({key})"
+    return None, "unknown device: pass --bandwidth GB/s"
+
+
+def _stats(x, x_ref, flags):
+    from mjx_loco.qp import reference as ref
+
+    x = np.asarray(x, np.float64)
+    err = ref.rel_err(x, x_ref)
+    err = np.where(np.isfinite(err), err, np.inf)
+    fl = np.asarray(flags)
+    names = {"nonfinite_input": 1, "bounds_inverted": 2, "factor_failed": 4, "nonfinite_output": 8,
+             "not_converged": 16, "primal_infeasible": 32, "polished": 64}
+    return dict(err_median=float(np.median(err)), err_p99=float(np.percentile(err, 99)),
+                err_max=float(np.max(err)), n_err=int(err.size),
+                nonfinite=int((~np.isfinite(x)).sum()),
+                flag_counts={k: int(((fl & v) != 0).sum()) for k, v in names.items()},
+                n_clean=int((fl == 0).sum()))
+
+
+def _time_solve(fn, args, reps):
+    import jax
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return out, first, float(np.median(ts)), ts
+
+
+def _main(argv: Sequence[str] | None = None) -> None:
+    a = _parse(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    import jax
+    import jax.numpy as jnp
+    import jaxlib
+
+    from mjx_loco.qp import QPSettings, solve
+    from mjx_loco.qp import reference as ref
+    from mjx_loco.qp import tsid_like
+
+    dev = jax.devices()[0]
+    dev_name = getattr(dev, "device_kind", str(dev))
+    bw, bw_src = _bandwidth(dev_name, a.bandwidth)
+    cold_s = QPSettings()
+    warm_s, warm_src = controller_settings(a.warm_iters)
+    speed = {k: v for k, v in (("matvec", a.matvec), ("unroll", a.unroll)) if v is not None}
+    if speed:
+        import dataclasses
+
+        cold_s = dataclasses.replace(cold_s, **speed).validate()
+        warm_s = dataclasses.replace(warm_s, **speed).validate()
+    result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                  jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
+                  platform=dev.platform, host=platform.node(), python=platform.python_version(),
+                  args=vars(a), bandwidth_bytes_per_s=bw, bandwidth_source=bw_src,
+                  cold_settings=_settings_dict(cold_s), warm_settings=_settings_dict(warm_s),
+                  warm_settings_source=warm_src, results=[])
+    print(f"device {dev_name} ({dev.platform}), jax {jax.__version__}, bandwidth "
+          f"{'?' if bw is None else f'{bw / 1e12:.2f} TB/s'} [{bw_src}]", flush=True)
+
+    # ---- QPs and the OSQP reference ----------------------------------------------------------------
+    try:
+        import mujoco  # noqa: F401  (tsid_like builds the QPs from MuJoCo C)
+        import osqp  # noqa: F401
+    except ImportError as e:
+        raise UsageError(f"the QP bench needs mujoco and osqp ({e}); install them (pip install mujoco osqp)") from None
+    t0 = time.perf_counter()
+    pool = tsid_like.generate(a.pool, seed=a.seed, accel_box=a.accel_box)
+    prev = perturb(pool, a.perturb, a.seed + 1)
+    t_gen = time.perf_counter() - t0
+    n, m = pool.q.shape[1], pool.l.shape[1]
+    print(f"generated {a.pool} QPs (n={n}, m={m}) in {t_gen:.1f} s", flush=True)
+    t0 = time.perf_counter()
+    r_ref = ref.osqp_solve(*pool.arrays, eps=1e-9)
+    t_ref = time.perf_counter() - t0
+    n_os = min(a.osqp_n, a.pool)
+    r_os = ref.osqp_solve(*pool.take(np.arange(n_os)).arrays, eps=1e-3)
+    os_solve = float(np.sum(r_os.solve_time))
+    result["osqp"] = dict(n=n_os, eps=1e-3, qps_per_s_solve=n_os / os_solve, qps_per_s_wall=n_os / r_os.wall_time,
+                          iters_median=float(np.median(r_os.iters)), solved=int(r_os.solved.sum()),
+                          err_vs_1e9=_stats(r_os.x, r_ref.x[:n_os], np.zeros(n_os, np.int32)),
+                          reference_eps=1e-9, reference_solved=int(r_ref.solved.sum()), reference_s=t_ref)
+    print(f"OSQP (1 core, eps 1e-3): {result['osqp']['qps_per_s_solve']:.0f} QPs/s (solve time), "
+          f"{result['osqp']['qps_per_s_wall']:.0f} QPs/s (with setup); reference at 1e-9 took {t_ref:.1f} s",
+          flush=True)
+    ok_ref = r_ref.solved
+    result["floor_cold"] = floor_model(n, m, cold_s.iters, cold_s.prox_every)
+    result["floor_warm"] = floor_model(n, m, warm_s.iters, warm_s.prox_every)
+
+    def cold_fn(P, q, A, l, u):
+        return solve(P, q, A, l, u, cold_s)
+
+    def warm_fn(P, q, A, l, u, wx, wz, wy, wrho):
+        from mjx_loco.qp import QPWarmStart
+
+        return solve(P, q, A, l, u, warm_s, warm=QPWarmStart(x=wx, z=wz, y=wy, rho=wrho))
+
+    # solve() is jitted inside (cached per shape and settings): no outer jit, so the tests' compiles are reused
+    cold_j, warm_j = cold_fn, warm_fn
+    f32 = lambda arrs: tuple(jnp.asarray(x, jnp.float32) for x in arrs)  # noqa: E731
+
+    with jax.default_matmul_precision("highest"):
+        for B in a.batches:
+            idx = np.arange(B) % a.pool
+            cur = f32(pool.take(idx).arrays)
+            old = f32(prev.take(idx).arrays)
+            row = dict(batch=B, n=n, m=m)
+            # (a) cold default
+            sol, first, med, ts = _time_solve(cold_j, cur, a.reps)
+            u = np.arange(min(B, a.pool))
+            keep = u[ok_ref[u]]
+            row["cold"] = dict(first_call_s=first, median_s=med, times_s=ts, qps_per_s=B / med,
+                               **_stats(np.asarray(sol.x)[keep], r_ref.x[keep], np.asarray(sol.flags)[keep]))
+            row["cold"]["nonfinite"] = int((~np.isfinite(np.asarray(sol.x))).sum())
+            # (b) warm: previous millisecond = cold solution of the perturbed QP
+            prev_sol = jax.block_until_ready(cold_j(*old))
+            wrho = prev_sol.rho if a.warm_rho is None else jnp.full_like(prev_sol.rho, a.warm_rho)
+            wargs = cur + (prev_sol.x, prev_sol.z, prev_sol.y, wrho)
+            wsol, wfirst, wmed, wts = _time_solve(warm_j, wargs, a.reps)
+            row["warm"] = dict(first_call_s=wfirst, median_s=wmed, times_s=wts, qps_per_s=B / wmed,
+                               **_stats(np.asarray(wsol.x)[keep], r_ref.x[keep], np.asarray(wsol.flags)[keep]))
+            row["warm"]["nonfinite"] = int((~np.isfinite(np.asarray(wsol.x))).sum())
+            # the warm start alone (no iterations would give this error): how much the 25 iterations add
+            row["warm"]["start_err_median"] = _stats(np.asarray(prev_sol.x)[keep], r_ref.x[keep],
+                                                     np.zeros(len(keep), np.int32))["err_median"]
+            for key, fl in (("cold", result["floor_cold"]), ("warm", result["floor_warm"])):
+                r = row[key]
+                r["loop_bytes_per_s"] = r["qps_per_s"] * fl["loop_bytes"]
+                r["loop_flops_per_s"] = r["qps_per_s"] * fl["loop_flops"]
+                r["frac_of_bandwidth"] = None if bw is None else r["loop_bytes_per_s"] / bw
+                r["bound_qps_per_s"] = None if bw is None else bw / fl["loop_bytes"]
+            result["results"].append(row)
+            write_json(out / "qp_bench.json", result)
+            print(f"batch {B}: cold {row['cold']['qps_per_s']:.3g} QPs/s (first call {first:.1f} s), "
+                  f"warm {row['warm']['qps_per_s']:.3g} QPs/s (first call {wfirst:.1f} s)", flush=True)
+
+    _table(result, out)
+
+
+def _settings_dict(s) -> dict:
+    import dataclasses
+
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()}
+
+
+def _table(result: dict, out: Path) -> None:
+    o = result["osqp"]
+    fc, fw = result["floor_cold"], result["floor_warm"]
+    print()
+    print(f"device {result['device']}, jax {result['jax_version']} / jaxlib {result['jaxlib_version']}, "
+          f"{result['date']}")
+    print(f"floor: {fc['bytes_per_iter']} B and {fc['flops_per_iter']} FLOP per ADMM iteration per QP "
+          f"(S is m x m float32); cold {fc['iters']} it, warm {fw['iters']} it")
+    print(f"OSQP C, 1 core, eps 1e-3 cold: {o['qps_per_s_solve']:.0f} QPs/s, median {o['iters_median']:.0f} it, "
+          f"err median {o['err_vs_1e9']['err_median']:.1e} p99 {o['err_vs_1e9']['err_p99']:.1e}")
+    print()
+    print("| batch | setting | QPs/s | first call s | err median | err p99 | non-finite | not conv. | "
+          "loop GB/s | of bandwidth |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in result["results"]:
+        for key in ("cold", "warm"):
+            c = r[key]
+            frac = "?" if c["frac_of_bandwidth"] is None else f"{100 * c['frac_of_bandwidth']:.0f}%"
+            print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c['first_call_s']:.1f} | "
+                  f"{c['err_median']:.1e} | {c['err_p99']:.1e} | {c['nonfinite']} | "
+                  f"{c['flag_counts']['not_converged']} | {c['loop_bytes_per_s'] / 1e9:.0f} | {frac} |")
+    print(f"\nwrote {out / 'qp_bench.json'}")
+
+
+main = cli_main(_main)
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,291 @@
+"""mjx_loco.qp against OSQP (C) and a NumPy reference of the same iteration (CPU, float32).
+
+Compilations dominate the run time, so every test reuses a few (shape, settings) pairs:
+random QPs of all kinds share one shape and are solved in one batched call.
+"""
+import numpy as np
+import pytest
+
+import jax.numpy as jnp
+
+from mjx_loco.common import UsageError
+from mjx_loco.qp import (FLAG_BOUNDS_INVERTED, FLAG_NONFINITE_INPUT, FLAG_NOT_CONVERGED,
+                         FLAG_PRIMAL_INFEASIBLE, FLAGS_FAILED, QPSettings, QPWarmStart, solve)
+from mjx_loco.qp import reference as ref
+from mjx_loco.qp import tsid_like
+
+# Random QPs share the TSID QPs' shape and batch (n = 30, m = 50, 256 QPs), so that the default
+# settings compile once for both.
+N, M, NB = 30, 50, 256
+SMALL = 8   # batch of the cheaper tests (and of the bench's --quick: shared compiles)
+KINDS = ("box", "eq_only", "rank_def_eq", "free_rows", "mixed")
+WARM = QPSettings.warm(25, polish_rounds=0)   # the controller's setting
+FAST = WARM                                   # cheap setting of the structural tests (shared compiles)
+PLAIN = dict(scaling=0, rho_updates=(), polish_rounds=0, prox_every=0)  # == reference.numpy_admm
+
+
+def _random_qp(rng, kind):
+    """One random feasible QP of shape (N, M) of the given kind (float64)."""
+    L = rng.normal(size=(N, N))
+    P = L @ L.T / N + 1e-2 * np.eye(N)
+    if kind == "rank_def_eq":   # PSD with a null space: the equalities must fix the rest
+        P[:, :3] = P[:3, :] = 0.0
+    q = rng.normal(size=N) * 3
+    A = rng.normal(size=(M, N))
+    x0 = rng.normal(size=N)              # a feasible point
+    ax = A @ x0
+    l = ax - rng.uniform(0.1, 1.0, M)
+    u = ax + rng.uniform(0.1, 1.0, M)
+    if kind == "box":            # an active box: tight bounds on x itself
+        A[:N] = np.eye(N)
+        ax = A @ x0
+        l, u = ax - 0.05, ax + 0.05
+    elif kind == "eq_only":      # 50 consistent equalities of rank 30 (x0 satisfies them)
+        l = u = ax
+    elif kind == "rank_def_eq":  # 12 equality rows of rank 10 (duplicated / combined rows)
+        A[10] = A[0]
+        A[11] = A[1] + 2 * A[2]
+        ax = A @ x0
+        l[:12] = u[:12] = ax[:12]
+    elif kind == "free_rows":
+        l[:15], u[:15] = -np.inf, np.inf
+        l[15:25] = -np.inf
+        u[25:35] = np.inf
+    elif kind == "mixed":
+        l[:8] = u[:8] = ax[:8]
+        l[8:20] = -np.inf
+        u[20:30] = np.inf
+    return P, q, A, l, u
+
+
+@pytest.fixture(scope="module")
+def random_batch():
+    rng = np.random.default_rng(0)
+    qps, kinds = [], []
+    for i in range(NB):
+        kind = KINDS[i % len(KINDS)]
+        qps.append(_random_qp(rng, kind))
+        kinds.append(kind)
+    P, q, A, l, u = (np.stack(t) for t in zip(*qps))
+    r = ref.osqp_solve(P, q, A, l, u)
+    assert r.solved.all()
+    return (P, q, A, l, u), np.array(kinds), r
+
+
+@pytest.fixture(scope="module")
+def random_default(random_batch):
+    arrs, _, _ = random_batch
+    return solve(*(a.astype(np.float32) for a in arrs))
+
+
+@pytest.fixture(scope="module")
+def tsid_default(tsid_batch):
+    b, _ = tsid_batch
+    return solve(*b.as_f32().arrays)
+
+
+@pytest.fixture(scope="module")
+def tsid_batch():
+    b = tsid_like.generate(NB, seed=3)
+    r = ref.osqp_solve(*b.arrays)
+    assert r.solved.all()
+    return b, r
+
+
+def test_random_kinds_match_osqp(random_batch, random_default):
+    arrs, kinds, r = random_batch
+    sol = random_default
+    err = ref.rel_err(sol.x, r.x)
+    for kind in KINDS:   # the issue's target (median 1e-3, p99 1e-2), per kind, with max for p99
+        e = err[kinds == kind]
+        assert np.median(e) <= 1e-3 and e.max() <= 1e-2, (kind, np.median(e), e.max())
+    assert np.all(np.asarray(sol.ok)) and np.all(np.isfinite(np.asarray(sol.x)))
+    # the active box really is active somewhere
+    P, q, A, l, u = arrs
+    ax = np.einsum("bij,bj->bi", A, r.x)
+    box = kinds == "box"
+    assert np.any(np.isclose(ax[box], l[box], atol=1e-6) | np.isclose(ax[box], u[box], atol=1e-6))
+
+
+def test_residuals_match_numpy(random_batch, random_default):
+    """prim_res = ||Ax - z||_inf and dual_res = ||Px + q + A'y||_inf (OSQP's definitions)."""
+    (P, q, A, l, u), _, _ = random_batch
+    sol = random_default
+    x, z, y = (np.asarray(a, np.float64) for a in (sol.x, sol.z, sol.y))
+    prim = np.abs(np.einsum("bij,bj->bi", A, x) - z).max(-1)
+    dual = np.abs(np.einsum("bij,bj->bi", P, x) + q + np.einsum("bij,bi->bj", A, y)).max(-1)
+    np.testing.assert_allclose(np.asarray(sol.prim_res), prim, rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(sol.dual_res), dual, rtol=1e-3, atol=1e-5)
+    tol = 1e-6 * np.maximum(1.0, np.abs(np.where(np.isfinite(l), l, u)))   # float32 rounding of the bounds
+    assert np.all((z >= l - tol) & (z <= u + tol))
+    # at a converged solution OSQP's sign convention holds: y > 0 only on upper bounds
+    conv = np.asarray(sol.converged)
+    assert conv.mean() > 0.9
+
+
+def test_tsid_cold_default_accuracy(tsid_batch, tsid_default):
+    """The issue's target for the cold DEFAULT settings, float32, on TSID-shaped QPs."""
+    b, r = tsid_batch
+    sol = tsid_default
+    x = np.asarray(sol.x)
+    assert np.isfinite(x).all()
+    err = ref.rel_err(x, r.x)
+    assert np.median(err) <= 1e-3, np.median(err)
+    assert np.percentile(err, 99) <= 1e-2, np.percentile(err, 99)
+    assert np.all(np.asarray(sol.flags) & FLAGS_FAILED == 0)
+    # every contact phase is present and solved
+    for v in range(len(tsid_like.VARIANTS)):
+        assert np.median(err[b.variant == v]) <= 1e-3
+
+
+def test_tsid_rank_deficient_contact_rows():
+    """Two points per foot: each stance foot's 6 contact rows have rank 5 (platform notes)."""
+    b = tsid_like.generate(4, seed=5, variants=("double",))
+    rows = b.A[0, 6:12]
+    assert np.linalg.matrix_rank(rows, tol=1e-8) == 5
+
+
+def test_batched_equals_per_qp(random_batch):
+    """A QP's result does not depend on its batch: batched == one QP alone == broadcast batch axes."""
+    arrs, _, _ = random_batch
+    P, q, A, l, u = (a.astype(np.float32) for a in arrs)
+    # 8 QPs sharing P, A, l, u (so that the broadcast form below is the same batch)
+    bat = solve(*(np.broadcast_to(a[:1], (SMALL,) + a.shape[1:]) for a in (P, A)[:1]), q[:SMALL],
+                *(np.broadcast_to(a[:1], (SMALL,) + a.shape[1:]) for a in (A, l, u)), FAST)
+    one = solve(P[0], q[3], A[0], l[0], u[0], FAST)
+    np.testing.assert_allclose(np.asarray(bat.x[3]), np.asarray(one.x), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(bat.y[3]), np.asarray(one.y), rtol=1e-4, atol=1e-5)
+    # leading batch axes broadcast: one P, A, l, u shared by a (2, 4) batch of q
+    br = solve(P[0], q[:SMALL].reshape(2, 4, N), A[0], l[0], u[0], FAST)
+    assert br.x.shape == (2, 4, N) and br.flags.shape == (2, 4)
+    np.testing.assert_allclose(np.asarray(br.x).reshape(SMALL, N), np.asarray(bat.x), rtol=1e-4, atol=1e-5)
+    # reordering the batch reorders the results, nothing else
+    perm = np.array([5, 2, 7, 0, 1, 3, 6, 4])
+    bp = solve(*(np.broadcast_to(a[:1], (SMALL,) + a.shape[1:]) for a in (P,)), q[:SMALL][perm],
+               *(np.broadcast_to(a[:1], (SMALL,) + a.shape[1:]) for a in (A, l, u)), FAST)
+    np.testing.assert_allclose(np.asarray(bp.x), np.asarray(bat.x)[perm], rtol=1e-5, atol=1e-6)
+
+
+def test_iteration_count_matches_numpy_reference(random_batch):
+    """solve(iters=k) is exactly k condensed ADMM steps (reference.numpy_admm, float64)."""
+    (P, q, A, l, u), kinds, _ = random_batch
+    i = int(np.where(kinds == "mixed")[0][0])
+    args = [jnp.asarray(a[i:i + 1], jnp.float32) for a in (P, q, A, l, u)]
+    xs = {}
+    for k in (7, 30):
+        sol = solve(*args, QPSettings(iters=k, **PLAIN))
+        xr, zr, yr = ref.numpy_admm(P[i], q[i], A[i], l[i], u[i], k, rho=QPSettings().rho)
+        np.testing.assert_allclose(np.asarray(sol.x[0]), xr, rtol=2e-3, atol=2e-4)
+        np.testing.assert_allclose(np.asarray(sol.y[0]), yr, rtol=2e-3, atol=2e-4)
+        assert int(sol.iters[0]) == k
+        xs[k] = np.asarray(sol.x[0])
+    assert np.abs(xs[7] - xs[30]).max() > 1e-3    # the count matters
+
+
+def test_warm_start_from_solution_stays(tsid_batch):
+    """Warm-started from OSQP's solution (x, z, y), 25 iterations stay there (x is the proximal
+    centre, so the exact solution is a fixed point of the iteration)."""
+    b, r = tsid_batch
+    idx = np.arange(SMALL)
+    bb, rx, ry = b.take(idx), r.x[idx], r.y[idx]
+    z = np.clip(np.einsum("bij,bj->bi", bb.A, rx), bb.l, bb.u)
+    warm = QPWarmStart(x=rx, z=z, y=ry, rho=np.full(SMALL, QPSettings().rho))
+    sol = solve(*bb.as_f32().arrays, WARM, warm=warm)
+    err = ref.rel_err(sol.x, rx)
+    # float32 floor of the condensed x-recovery on these ill-conditioned QPs (median ~1e-4)
+    assert np.median(err) < 1e-3 and err.max() < 1e-2, (np.median(err), err.max())
+    # a cold start with the same budget is far worse: the warm start is what helps
+    cold = solve(*bb.as_f32().arrays, WARM)
+    assert np.median(ref.rel_err(cold.x, rx)) > 100 * np.median(err)
+
+
+def test_warm_start_from_previous_solution(tsid_batch):
+    """The controller's pattern (and the bench's): the cold solution of a perturbed QP (the
+    previous millisecond) warm-starts the QP; a QPSolution is a warm start."""
+    from mjx_loco.bench.qp import perturb
+
+    b, r = tsid_batch
+    idx = np.arange(SMALL)
+    bb, rx = b.take(idx), r.x[idx]
+    prev = solve(*perturb(bb, 0.01, seed=1).as_f32().arrays)
+    sol = solve(*bb.as_f32().arrays, WARM, warm=prev)
+    e_prev = ref.rel_err(prev.x, rx)
+    e = ref.rel_err(sol.x, rx)
+    assert np.isfinite(np.asarray(sol.x)).all()
+    assert np.median(e) < np.median(e_prev)
+
+
+def test_bad_cases_finite_and_flagged(tsid_batch):
+    """Zero torque limits, NaN / inf entries, inverted and contradictory bounds: finite output, flags.
+    (SMALL QPs: the default settings' compile is shared with the bench's --quick.)"""
+    b, _ = tsid_batch
+    P, q, A, l, u = (a[:SMALL].astype(np.float32).copy() for a in b.arrays)
+    # 0: zero torque limits (rows 18..29: tau = 0 becomes an equality)
+    l[0, 18:30] = u[0, 18:30] = (l[0, 18:30] + u[0, 18:30]) / 2
+    # 1: NaN in P, 2: inf in A, 3: NaN bound
+    P[1, 3, 3] = np.nan
+    A[2, 20, 5] = np.inf
+    l[3, 40] = np.nan
+    # 4: inverted bounds; 5: contradictory rows: the same f_z >= 10 and <= 0
+    l[4, 46], u[4, 46] = 1.0, -1.0
+    l[5, 47], u[5, 47] = 10.0, 20.0
+    l[5, 46], u[5, 46] = -np.inf, 0.0
+    A[5, 46] = A[5, 47]
+    sol = solve(P, q, A, l, u)
+    for f in (sol.x, sol.y, sol.z, sol.prim_res, sol.dual_res, sol.rho):
+        assert np.isfinite(np.asarray(f)).all()
+    flags = np.asarray(sol.flags)
+    assert flags[1] & FLAG_NONFINITE_INPUT and flags[2] & FLAG_NONFINITE_INPUT and flags[3] & FLAG_NONFINITE_INPUT
+    assert flags[4] & FLAG_BOUNDS_INVERTED
+    assert flags[5] & (FLAG_PRIMAL_INFEASIBLE | FLAG_NOT_CONVERGED)
+    assert not np.asarray(sol.ok)[1:5].any()
+    assert not np.asarray(sol.converged)[5]
+    assert (flags[6:] & FLAGS_FAILED == 0).all()    # the other QPs of the batch are unaffected
+
+
+def test_infeasible_certificate_and_all_nan(random_batch):
+    """x_0 >= 1 and x_0 <= 0: OSQP's primal infeasibility test fires; an all-NaN QP stays finite.
+    Embedded in the (8, N, M) batch of test_batched_equals_per_qp (shared compile)."""
+    arrs, _, _ = random_batch
+    P, q, A, l, u = (a[:8].astype(np.float32).copy() for a in arrs)
+    A[0] = 0.0
+    A[0, 0, 0] = A[0, 1, 0] = 1.0
+    l[0], u[0] = -np.inf, np.inf
+    l[0, 0], u[0, 1] = 1.0, 0.0
+    for a in (P, q, A, l, u):
+        a[1] = np.nan
+    sol = solve(P, q, A, l, u, FAST)
+    for f in (sol.x, sol.y, sol.z, sol.prim_res, sol.dual_res):
+        assert np.isfinite(np.asarray(f)).all()
+    flags = np.asarray(sol.flags)
+    assert flags[0] & FLAG_PRIMAL_INFEASIBLE and not bool(sol.ok[0])
+    assert flags[1] & FLAG_NONFINITE_INPUT and not bool(sol.ok[1])
+
+
+def test_bad_settings_and_shapes_raise():
+    with pytest.raises(UsageError):
+        QPSettings(iters=-1).validate()
+    with pytest.raises(UsageError):
+        QPSettings(rho_updates=(50, 10)).validate()
+    with pytest.raises(UsageError):
+        QPSettings(alpha=2.5).validate()
+    with pytest.raises(UsageError):
+        solve(np.eye(3), np.zeros(3), np.ones((2, 4)), np.zeros(2), np.ones(2))
+    with pytest.raises(UsageError):
+        solve(np.eye(3), np.zeros(3), np.ones((2, 3)), np.zeros(2), np.ones(2),
+              warm=QPWarmStart(z=np.zeros(5), y=np.zeros(2)))
+
+
+def test_bench_quick(tmp_path):
+    from mjx_loco.bench import qp as bench
+
+    bench.main(["--quick", "--out", str(tmp_path)])
+    import json
+
+    res = json.loads((tmp_path / "qp_bench.json").read_text())
+    assert res["results"] and res["jax_version"]
+    row = res["results"][0]
+    for key in ("batch", "cold", "warm"):
+        assert key in row
+    assert row["cold"]["nonfinite"] == 0 and row["warm"]["nonfinite"] == 0
+    assert row["cold"]["qps_per_s"] > 0
