@@ -18,9 +18,10 @@ stance-foot frame of III-B: origin at the stance foot's sole-centre site, axes y
 (roll and pitch dropped). The commanded velocity (v_x^d, v_y^d) is in the heading frame; the heading is
 the world +x axis (yaw 0), which the TSID's orientation task tracks.
 
-Gait (III-D). A step lasts at most T = 0.4 s. Stance and swing switch at touchdown: when the phase ends
-(t >= T), or earlier, once t >= swing.early_touchdown_frac * T, when the swing foot's vertical contact force
-exceeds `touchdown_force` (early contact, e.g. on a step up). At every touchdown the new swing foot's
+Gait (III-D). A step lasts T = 0.4 s. Stance and swing switch at touchdown: when the swing foot's vertical
+contact force exceeds `touchdown_force` once t >= swing.early_touchdown_frac * T (early contact, e.g. on a
+step up, or contact at the end of the phase), or, with no contact, at t >= T + swing.max_overrun (late
+touchdown: the foot keeps descending at swing.overrun_speed after T, e.g. when stepping down blind). At every touchdown the new swing foot's
 position is latched as the start of its trajectory and the new stance foot's position as the stance
 hold target. If a touchdown falls inside a policy step, the new swing foot's target is its own start
 (lift in place) until the next policy tick gives a landing point.
@@ -94,7 +95,10 @@ class EnvConfig:
     # timing, paper III-F: policy at 33 Hz over a 1 kHz controller, 300 steps = 9 s
     n_substeps: int = 30
     episode_length: int = 300
-    swing: traj.SwingConfig = traj.SwingConfig()  # T = 0.4 s fixed step (III-D, IV-C), early-touchdown phase
+    # T = 0.4 s fixed step (III-D, IV-C). Late touchdown: a swing foot with no ground contact at T keeps
+    # descending at 0.4 m/s for up to 0.2 s (8 cm) before it is declared the stance foot anyway; without
+    # it a blind step down (hills, slopes) made a stance foot of a foot still 5-10 cm in the air.
+    swing: traj.SwingConfig = traj.SwingConfig(overrun_speed=0.4, max_overrun=0.2)
     # terrain, paper III-F: a family drawn per episode from the training set
     terrain: T.TerrainConfig = T.TerrainConfig()
     families: tuple = T.TRAIN_FAMILIES

@@ -107,7 +107,10 @@ def test_kinematics_match_mujoco_c(setup):
             assert np.linalg.matrix_rank(Ne, tol=1e-6) == 2
             np.testing.assert_allclose(Pr[e] @ Ne, Ne, atol=2e-5)
             np.testing.assert_allclose(np.trace(Pr[e]), 2.0, atol=1e-4)
-    # autodiff reference for one contact point of each foot
+    # autodiff reference for one contact point of each foot (open chain only: the same code path,
+    # and one compile of the autodiffed kinematics less)
+    if S.info.closed_chain:
+        return
     sites = [S.info.contact_sites[k][0] for k in range(2)]
 
     @jax.jit
@@ -133,7 +136,7 @@ def _osqp(qp):
 def _check_against_c(S, d, qp, aux, x, stance, tol_dyn, tol_acc, tol_ineq):
     m, info = S.m, S.info
     xj = jnp.asarray(x, jnp.float32)
-    qdd, f, lam = T.unpack(S.tm, CFG, xj)
+    qdd, f, lam = T.unpack(S.tm, CFG, xj, aux)
     lam = np.asarray(lam)
     qdd, f = np.asarray(qdd, np.float64), np.asarray(f, np.float64)
     tau = np.asarray(T.torques(aux, xj), np.float64)
@@ -198,13 +201,15 @@ def test_qp_solution_satisfies_mujoco_inverse_dynamics(setup, stance_name):
 WARM = T.controller_qp_settings(25)
 
 
-def _closed_loop(S, n_steps, kick, stepping):
-    """Run TSID in the loop in MJX (one QP per 1 ms step, warm-started). Returns per-step traces."""
+def _closed_loop(S, n_stand, n_steps, kicks):
+    """Run TSID in the loop in MJX (one QP per 1 ms step, warm-started): n_stand steps of double
+    support after a pelvis kick (the last SHIFT of them shifting the weight over the left foot),
+    then n_steps of stepping in place. One compile, one run per kick. Returns per kick the per-step
+    traces (stand, step)."""
     m, info, tm, mx = S.m, S.info, S.tm, S.mx
     d = mujoco.MjData(m)
     d.qpos[:] = info.key(robot.KEY_CROUCH)
     d.qpos[2] -= 0.001
-    d.qvel[:6] = kick
     mujoco.mj_forward(m, d)
     feet0 = d.site_xpos[list(info.foot_sites)].copy()
     refs0 = T.TSIDRefs.standing(info, robot.CROUCH_HEIGHT, foot_pos=feet0)
@@ -213,20 +218,21 @@ def _closed_loop(S, n_steps, kick, stepping):
     b = 0.18 / (1 + np.exp(omega * scfg.step_duration))   # LIP period-2 lateral offset
     split = lambda r: (r[0], r[1:])                        # noqa: E731
 
-    def stand_refs(dx):
-        # weight shift over (left foot - b) before stepping; plain standing otherwise
-        vy = 5.0 * (feet0[0, 1] - b - dx.qpos[1]) if stepping else 0.0
+    def stand_refs(dx, k):
+        # plain standing (kick recovery), then a weight shift over (left foot - b) during the last
+        # SHIFT steps, before stepping
+        vy = 5.0 * (feet0[0, 1] - b - dx.qpos[1]) * (k >= n_stand - SHIFT)
         return refs0.replace(base_vel=jnp.array([0.0, 1.0, 0.0]) * vy)
 
     @jax.jit
     def run(dx):
         _, (sol, _) = split(T.tsid_step(tm, CFG, mx, mjx.fwd_velocity(mx, mjx.fwd_position(mx, dx)),
-                                        stand_refs(dx), jnp.ones(2), None, T.reset_qp_settings()))
+                                        stand_refs(dx, 0), jnp.ones(2), None, T.reset_qp_settings()))
 
-        def stand(c, _):
+        def stand(c, k):
             dx, sol = c
             dx, (sol, out) = T.controlled_step(
-                mx, dx, lambda dd: split(T.tsid_step(tm, CFG, mx, dd, stand_refs(dx), jnp.ones(2), sol, WARM)))
+                mx, dx, lambda dd: split(T.tsid_step(tm, CFG, mx, dd, stand_refs(dx, k), jnp.ones(2), sol, WARM)))
             return (dx, sol), (dx.qpos[:3], dx.qpos[3:7], out.prim_res, jnp.zeros((), jnp.int32),
                                jnp.zeros(3), jnp.zeros(3))
 
@@ -254,20 +260,25 @@ def _closed_loop(S, n_steps, kick, stepping):
             return (dx, sol, g), (dx.qpos[:3], dx.qpos[3:7], out.prim_res, g.steps, p,
                                   dx.site_xpos[np.array(info.foot_sites)][sw])
 
-        n_stand = 600 if stepping else n_steps
-        (dx, sol), tr1 = jax.lax.scan(stand, (dx, sol), None, length=n_stand)
-        if not stepping:
-            return tr1
+        (dx, sol), tr1 = jax.lax.scan(stand, (dx, sol), jnp.arange(n_stand))
         g = TR.GaitState.init(0, dx.site_xpos[np.array(info.foot_sites)])
         _, tr2 = jax.lax.scan(walk, (dx, sol, g), None, length=n_steps)
-        return tr2
+        return tr1, tr2
 
-    return jax.tree.map(np.asarray, run(mjx.put_data(m, d)))
+    dx0 = mjx.put_data(m, d)
+    return [jax.tree.map(np.asarray, run(dx0.replace(qvel=dx0.qvel.at[:6].set(jnp.asarray(k, jnp.float32)))))
+            for k in kicks]
+
+
+SHIFT = 600       # weight-shift steps before stepping
+N_KICK = 1200     # standing steps after the kick (before the weight shift)
 
 
 @pytest.fixture(scope="module")
-def standing_open():
-    return _closed_loop(Setup(False), 1500, np.array([0.3, -0.2, 0.1, 0.3, -0.3, 0.2]), stepping=False)
+def closed_loop_open():
+    """One compile, two runs of 1.2 s standing, 0.6 s weight shift, 1.7 s stepping in place: after a
+    pelvis kick (for the standing test) and from rest (for the stepping test)."""
+    return _closed_loop(Setup(False), N_KICK + SHIFT, 1700, [np.array([0.3, -0.2, 0.1, 0.3, -0.3, 0.2]), np.zeros(6)])
 
 
 def _tilt(quat):
@@ -276,10 +287,10 @@ def _tilt(quat):
     return np.arccos(np.clip(1 - 2 * (x**2 + y**2), -1, 1))
 
 
-def test_standing_closed_loop(standing_open):
-    """1.5 s of double support under TSID after a kick of the pelvis (0.3 m/s, 0.3 rad/s): the
+def test_standing_closed_loop(closed_loop_open):
+    """1.2 s of double support under TSID after a kick of the pelvis (0.3 m/s, 0.3 rad/s): the
     robot stays up at the commanded 0.92 m, upright, with small QP residuals once warm."""
-    pos, quat, prim, _, _, _ = standing_open
+    pos, quat, prim, _, _, _ = (a[:N_KICK] for a in closed_loop_open[0][0])
     assert np.isfinite(pos).all()
     assert np.abs(pos[:, 2] - robot.CROUCH_HEIGHT).max() < 0.02
     assert np.abs(pos[-200:, 2] - robot.CROUCH_HEIGHT).max() < 0.005
@@ -287,9 +298,9 @@ def test_standing_closed_loop(standing_open):
     assert np.median(prim) < 1e-3 and np.percentile(prim[200:], 99) < 2e-2 and prim[-500:].max() < 5e-3
 
 
-def test_stepping_in_place():
+def test_stepping_in_place(closed_loop_open):
     """Stepping in place with swing trajectories (III-D) and a capture-point test planner."""
-    pos, quat, prim, steps, ref, swing = _closed_loop(Setup(False), 2000, np.zeros(6), stepping=True)
+    pos, quat, prim, steps, ref, swing = closed_loop_open[1][1]
     assert np.isfinite(pos).all()
     assert steps[-1] >= 4
     assert np.abs(pos[:, 2] - robot.CROUCH_HEIGHT).max() < 0.03

@@ -45,9 +45,12 @@ class SwingConfig:
     min_clearance: float = 1e-3     # h_sw is clipped below at this (m); 0 would make the apex an end point
     overrun_speed: float = 0.0      # m/s downward after t > T while no touchdown was detected
     newton_iters: int = 12
-    # touchdown latch (see GaitState): swing ends at t >= T, or earlier on contact once
-    # t >= early_touchdown_frac * T (contact right after lift-off is ignored)
+    # touchdown latch (see GaitState): swing ends on contact once t >= early_touchdown_frac * T
+    # (contact right after lift-off is ignored), or without contact at t >= T + max_overrun. With
+    # max_overrun > 0 and overrun_speed > 0 a foot that has not found the ground by T (e.g. stepping
+    # down) keeps descending for up to max_overrun s instead of becoming a stance foot in the air.
     early_touchdown_frac: float = 0.5
+    max_overrun: float = 0.0        # s
 
 
 def min_jerk(t: jax.Array, p0: jax.Array, pT: jax.Array, T: float):
@@ -147,13 +150,14 @@ def update_gait(g: GaitState, foot_pos: jax.Array, swing_contact: jax.Array, dt:
                 cfg: SwingConfig = SwingConfig()) -> tuple[GaitState, jax.Array]:
     """Advance the phase by dt; at touchdown swap stance/swing and latch the feet (section III-D).
 
-    Touchdown: the phase ends (t >= T) or the swing foot touches the ground (swing_contact, bool)
-    after early_touchdown_frac * T. foot_pos: (2, 3) current sole-centre positions.
+    Touchdown: the swing foot touches the ground (swing_contact, bool) after early_touchdown_frac * T,
+    or the phase ends without contact (t >= T + max_overrun; max_overrun = 0: at T).
+    foot_pos: (2, 3) current sole-centre positions.
     Returns (new state, touchdown flag).
     """
     t = g.t_phase + dt
     T = cfg.step_duration
-    touchdown = (t >= T) | (swing_contact & (t >= cfg.early_touchdown_frac * T))
+    touchdown = (t >= T + cfg.max_overrun) | (swing_contact & (t >= cfg.early_touchdown_frac * T))
     new_stance = jnp.where(touchdown, 1 - g.stance, g.stance)
     g2 = GaitState(
         stance=new_stance,

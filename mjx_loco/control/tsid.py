@@ -7,11 +7,11 @@ Model (paper eq. (5)-(7)), n = nv, m = nu:
     M(q) qdd + h(q, qd) = B tau + J_c^T f_c + N^T lambda,     h = qfrc_bias - qfrc_passive
     N qdd + Ndot qd = 0                 (loop closure: MJCF `connect` rows, closed-chain variant)
     J_c qdd + Jdot_c qd = 0             (stance contact)
-QP (eq. (7)) over x = [qdd (nv), f_c (3 per contact point, 4 points per foot), lambda (3 per connect)]:
+QP (eq. (7)) over x = [qdd (nv), f_c (3 per contact point, 4 points per foot), lambda (2 per planar connect)]:
     min  sum_i ||J_i qdd + Jdot_i qd - A_i||^2_{Q_i} + ||f_c - f_c*||^2_{R_f} + ||lambda||^2_{R_lambda}
     s.t. unactuated rows of the dynamics         (6 floating-base rows + passive joints)   [eq.]
          stance foot spatial acceleration = 0     (6 rows per foot: full rank, see below)  [eq.]
-         loop closure                             (3 rows per connect)                      [eq.]
+         loop closure                             (2 rows per planar connect, 3 otherwise)  [eq.]
          friction pyramid, 4 sides per point, in the foot frame                             [ineq.]
          0 <= f_n <= f_max (f_n = 0 on a swing foot: static shapes, no branching)          [ineq.]
          |tau| <= tau_max, tau = S_a (M qdd + h - J_c^T f_c - N^T lambda)                  [ineq.]
@@ -104,6 +104,11 @@ class TSIDConfig:
     # None keeps the rho carried by the warm start (the cold solve's estimate).
     qp_rho: Optional[float] = 0.01
     force_ref_eps: float = 1e-4
+    # A warm start whose primal residual exceeds this (QP units), or that is flagged failed, is
+    # dropped (z = y = 0): after an infeasible QP (e.g. torque limits vs. contact rows under a large
+    # disturbance) ADMM's duals grow without bound, and carrying them on kept every later
+    # millisecond's QP at residuals ~1e20 (seen on hills), i.e. garbage torques until the fall.
+    warm_reset_res: float = 10.0
 
 
 @struct.dataclass
@@ -142,6 +147,10 @@ class TSIDModel:
     quat_dofs: tuple[int, ...]                 # free/ball rotational dofs (cdof_dot fix-up)
     body_dof_mask: tuple[tuple[bool, ...], ...]  # (nbody, nv): dof j moves body b
     root_body: int                             # subtree whose com the cdof are about (pelvis)
+    # Per connect: (body, 2 unit vectors in that body's frame) spanning the plane of a planar
+    # loop (all hinges parallel: the connect rows have rank 2, N is zero along the hinge axis),
+    # or None for a spatial loop (3 rows). See `make_tsid_model` and `kinematics`.
+    loop_planes: tuple = ()
 
     @property
     def nv(self) -> int:
@@ -153,7 +162,8 @@ class TSIDModel:
 
     @property
     def n_lambda(self) -> int:
-        return 3 * self.info.n_connect
+        """Loop-closure rows = loop forces: 2 per planar connect, 3 per spatial one."""
+        return sum(3 if lp is None else 2 for lp in self.loop_planes) if self.loop_planes else 3 * self.info.n_connect
 
     @property
     def n_x(self) -> int:
@@ -187,7 +197,47 @@ def make_tsid_model(m: mujoco.MjModel, info: Optional[RobotInfo] = None) -> TSID
     return TSIDModel(info=info, nbody=nb, dof_bodyid=tuple(int(x) for x in m.dof_bodyid),
                      quat_dofs=tuple(int(x) for x in quat),
                      body_dof_mask=tuple(tuple(bool(x) for x in row) for row in mask),
-                     root_body=roots.pop())
+                     root_body=roots.pop(), loop_planes=_loop_planes(m, info, mask))
+
+
+def _loop_planes(m: mujoco.MjModel, info: RobotInfo, mask: np.ndarray) -> tuple:
+    """For each connect: is the loop planar (every hinge that moves exactly one side of the loop
+    is parallel)? Then its 3 world-frame rows N = J1 - J2 have rank 2 at every configuration
+    (zero along the hinge axis), and the TSID keeps the 2 rows in the plane normal to the axis:
+    a constant full-rank row count, so the equality block stays consistent in float32 (3 rows of
+    rank 2 make it numerically infeasible: OSQP at 1e-9 reported 'primal infeasible') and the
+    basis moves continuously with the body (the warm start's duals stay valid).
+    Returns per connect (body id, ((3,), (3,)) in-plane unit vectors in that body's frame) or None.
+    """
+    out = []
+    d = mujoco.MjData(m)
+    d.qpos[:] = info.key_crouch
+    mujoco.mj_forward(m, d)
+    for e in range(info.n_connect):
+        b1, b2 = info.eq_body1[e], info.eq_body2[e]
+        loop_dofs = np.nonzero(mask[b1] != mask[b2])[0]
+        axes, bodies = [], []
+        ok = True
+        for dof in loop_dofs:
+            j = int(m.dof_jntid[dof])
+            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                ok = False
+                break
+            axes.append(d.xaxis[j].copy())
+            bodies.append(int(m.jnt_bodyid[j]))
+        if ok and axes and all(abs(abs(a @ axes[0]) - 1.0) < 1e-9 for a in axes):
+            body = int(m.body_parentid[bodies[0]])   # the hinge's parent: no in-plane rotation
+            R = d.xmat[body].reshape(3, 3)
+            a_loc = R.T @ axes[0]
+            # two unit vectors orthogonal to the hinge axis, in the body frame
+            t = np.eye(3)[int(np.argmin(np.abs(a_loc)))]
+            e1 = np.cross(a_loc, t)
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(a_loc, e1)
+            out.append((body, (tuple(float(x) for x in e1), tuple(float(x) for x in e2))))
+        else:
+            out.append(None)
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -211,9 +261,11 @@ class Kin(NamedTuple):
     J_point: jax.Array        # (P, 3, nv)
     foot_rot: jax.Array       # (2, 3, 3) foot frames (columns: x, y, z axes in world)
     N: jax.Array              # (3 n_connect, nv) loop-closure Jacobian J1 - J2 (world frame)
-    dN: jax.Array             # (3 n_connect,) Ndot qd, projected onto range(N) (see kinematics)
-    loop_err: jax.Array       # (3 n_connect,) p1 - p2, projected likewise
+    dN: jax.Array             # (n_lambda,) Ndot qd in the loop-row basis (see kinematics)
+    loop_err: jax.Array       # (n_lambda,) p1 - p2 in the loop-row basis
     loop_proj: jax.Array      # (n_connect, 3, 3) projector onto range(N) of each connect
+    N_rows: jax.Array         # (n_lambda, nv) the QP's loop-closure rows: B N (B = in-plane basis)
+    lam_map: jax.Array        # (3 n_connect, n_lambda) block-diag B^T: loop forces -> world connect forces
     qpos: jax.Array
     qvel: jax.Array
 
@@ -287,7 +339,7 @@ def kinematics(tm: TSIDModel, d: mjx.Data) -> Kin:
             p = d.site_xpos[s]
             jac, _, _ = _point_terms(d, fbt[k], com, p)
             Jp.append(jac), pp.append(p)
-    N, dN, err, basis = [], [], [], []
+    N, Nr, dN, err, basis, bases = [], [], [], [], [], []
     for e in range(info.n_connect):
         b1, b2 = info.eq_body1[e], info.eq_body2[e]
         p1 = d.xpos[b1] + _mm(d.xmat[b1], jnp.array(info.eq_anchor1[e]))
@@ -295,16 +347,14 @@ def kinematics(tm: TSIDModel, d: mjx.Data) -> Kin:
         j1, _, dj1 = _point_terms(d, _body_terms(tm, d, cdd_qd, b1), com, p1)
         j2, _, dj2 = _point_terms(d, _body_terms(tm, d, cdd_qd, b2), com, p2)
         Ne, dNe, ee = j1 - j2, dj1 - dj2, p1 - p2
-        # A planar loop (parallel hinges) has connect rows of rank 2: N is identically zero along
-        # the hinge axis, but the right-hand side (Ndot qd, Baumgarte terms) is not once the loop
-        # is slightly open, which makes the equality inconsistent. Project the right-hand side
-        # onto range(N) (the eigenvectors of N N^T with non-negligible eigenvalues). The
-        # projector is invariant to the eigenvector basis, so the rows stay the (world-frame)
-        # connect rows and the warm start of the next millisecond stays valid.
-        w, V = jnp.linalg.eigh(_mm(Ne, Ne.T))
-        keep = (w > 1e-6 * jnp.max(w)).astype(Ne.dtype)
-        proj = _mm(V * keep[None, :], V.T)
-        N.append(Ne), dN.append(_mm(proj, dNe)), err.append(_mm(proj, ee)), basis.append(proj)
+        lp = tm.loop_planes[e] if tm.loop_planes else None
+        if lp is None:
+            B = jnp.eye(3)
+        else:
+            # planar loop: the 2 in-plane directions, fixed to the hinge's body (see _loop_planes)
+            B = _mm(d.xmat[lp[0]], jnp.array(lp[1]).T).T               # (2, 3) world frame
+        N.append(Ne), Nr.append(_mm(B, Ne)), dN.append(_mm(B, dNe)), err.append(_mm(B, ee))
+        basis.append(_mm(B.T, B)), bases.append(B)
     nv = tm.nv
     fb = np.array(info.foot_bodies)
     return Kin(
@@ -315,6 +365,8 @@ def kinematics(tm: TSIDModel, d: mjx.Data) -> Kin:
         dN=jnp.concatenate(dN) if dN else jnp.zeros((0,)),
         loop_err=jnp.concatenate(err) if err else jnp.zeros((0,)),
         loop_proj=jnp.stack(basis) if basis else jnp.zeros((0, 3, 3)),
+        N_rows=jnp.concatenate(Nr) if Nr else jnp.zeros((0, nv)),
+        lam_map=(jax.scipy.linalg.block_diag(*[b.T for b in bases]) if bases else jnp.zeros((0, 0))),
         qpos=d.qpos, qvel=d.qvel)
 
 
@@ -469,7 +521,7 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     # ---- constraints ----
     Jc = kin.J_point.reshape(nf, nv)
     # (nv, n): tau-like map M qdd - Jc^T f - N^T lam in physical units (N, Nm) ...
-    dyn = jnp.concatenate([M, -sf * Jc.T, -sf * kin.N.T], axis=1)
+    dyn = jnp.concatenate([M, -sf * Jc.T, -sf * kin.N_rows.T], axis=1)
     # ... and its rows in the QP in units of force_scale (see TSIDConfig.force_scale)
     dyn_s, h_s = dyn / sf, h / sf
     ua = np.array(info.unactuated_dofs)
@@ -484,8 +536,8 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     rows_A.append(jnp.concatenate([Jf, jnp.zeros((12, nf + nl))], axis=1)); rows_l.append(bf); rows_u.append(bf)
     # loop closure (Baumgarte-stabilised): N qdd = -Ndot qd - kp err - kd N qd
     if nl:
-        bl = -kin.dN - cfg.kp_loop * kin.loop_err - cfg.kd_loop * _mm(kin.N, qd)
-        rows_A.append(jnp.concatenate([kin.N, jnp.zeros((nl, nf + nl))], axis=1)); rows_l.append(bl); rows_u.append(bl)
+        bl = -kin.dN - cfg.kp_loop * kin.loop_err - cfg.kd_loop * _mm(kin.N_rows, qd)
+        rows_A.append(jnp.concatenate([kin.N_rows, jnp.zeros((nl, nf + nl))], axis=1)); rows_l.append(bl); rows_u.append(bl)
     # friction pyramid in the foot frame (x_f in scaled units): (+-t - mu n) . f <= 0
     R = jnp.repeat(kin.foot_rot, len(info.contact_sites[0]), axis=0)               # (P, 3, 3)
     tx, ty, nz = R[:, :, 0], R[:, :, 1], R[:, :, 2]
@@ -526,9 +578,14 @@ class TSIDOutput:
     dyn_res: jax.Array    # () max |floating-base / passive dynamics residual| of x, N or Nm
 
 
-def unpack(tm: TSIDModel, cfg: TSIDConfig, x: jax.Array):
+def unpack(tm: TSIDModel, cfg: TSIDConfig, x: jax.Array, aux: Optional[QPAux] = None):
+    """(qdd, f (P, 3), lam). lam: the QP's loop forces (n_lambda,), or, with `aux`, the world-frame
+    connect forces (3 n_connect,) such that N^T lam (N = MuJoCo's 3 connect rows) is their torque."""
     nv, nf = tm.nv, 3 * tm.n_points
-    return x[:nv], cfg.force_scale * x[nv:nv + nf].reshape(tm.n_points, 3), cfg.force_scale * x[nv + nf:]
+    lam = cfg.force_scale * x[nv + nf:]
+    if aux is not None and tm.n_lambda:
+        lam = _mm(aux.kin.lam_map, lam)
+    return x[:nv], cfg.force_scale * x[nv:nv + nf].reshape(tm.n_points, 3), lam
 
 
 def torques(aux: QPAux, x: jax.Array) -> jax.Array:
@@ -575,11 +632,15 @@ def tsid_step(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: 
     kwargs = {} if qp_settings is None else {"settings": qp_settings}
     if warm is not None and cfg.qp_rho is not None and getattr(warm, "rho", None) is not None:
         warm = warm.replace(rho=jnp.full_like(warm.rho, cfg.qp_rho))
+    if warm is not None and getattr(warm, "prim_res", None) is not None:
+        from mjx_loco.qp import FLAGS_FAILED
+        bad = ~(warm.prim_res <= cfg.warm_reset_res) | ((warm.flags & FLAGS_FAILED) != 0)
+        warm = warm.replace(z=jnp.where(bad, 0.0, warm.z), y=jnp.where(bad, 0.0, warm.y))
     sol = solve(qp.P, qp.q, qp.A, qp.l, qp.u, warm=warm, **kwargs)
     x = sol.x
     lim = jnp.array(tm.info.torque_limits)
     tau = jnp.clip(torques(aux, x), -lim, lim)
-    qdd, f, lam = unpack(tm, cfg, x)
+    qdd, f, lam = unpack(tm, cfg, x, aux)
     ax = _mm(qp.A, x)
     ua = np.array(tm.info.unactuated_dofs)
     full = _mm(aux.dyn, x) + aux.h

@@ -1,0 +1,45 @@
+"""The robot walks (issue section 5) before any learning: the heuristic LIP/Raibert planner
+(mjx_loco.planner) drives the env's action interface over the 1 kHz TSID (one warm-started QP per
+millisecond), on flat ground at the paper's 0.5 m/s evaluation command.
+
+Runs the walk demo's library call (mjx_loco.walk_demo.run_walk) on a few randomised envs for a few
+seconds of simulated time, so it also checks what walk.json reports. It can fail: a robot that
+stands still, shuffles, falls or drifts off the command speed does.
+"""
+import numpy as np
+import pytest
+
+from mjx_loco import walk_demo as W
+
+SPEED = 0.5
+STEPS = 80           # policy steps at 33 Hz: 2.4 s, about 6 touchdowns (T = 0.4 s)
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    cfg = W.WalkConfig(flat_envs=2, envs_per_family=0, steps=STEPS, chunk=STEPS, speed=SPEED,
+                       families=(W.FLAT,), seed=1)
+    out = tmp_path_factory.mktemp("walk") / "walk.json"
+    res = W.run_walk(cfg, out_path=out, log=lambda *a: None)
+    assert out.exists()
+    return res
+
+
+def test_flat_walk_survives_and_tracks_command(result):
+    r = result["families"][W.FLAT]
+    assert result["complete"] and abs(r["horizon_s"] - STEPS * 0.03) < 1e-6
+    assert r["envs"] == 2
+    assert r["success_rate"] == 1.0, r             # no fall, tilt or NaN in 2.4 s
+    assert r["nan_terminations"] == 0
+    # it steps (stance/swing switches at touchdown, 0.4 s steps), it does not shuffle in place
+    assert r["mean_touchdowns"] >= 5, r
+    # forward speed: whole horizon (from rest) and steady part (last 2/3) near the command
+    assert abs(r["steady_speed"] - SPEED) < 0.1, r
+    assert abs(r["mean_speed"] - SPEED) < 0.15, r
+
+
+def test_flat_walk_qp_residuals_small(result):
+    # the warm-started controller QP (its iteration budget) stays accurate in closed loop
+    r = result["families"][W.FLAT]
+    assert np.isfinite(r["qp_prim_res_mean"]) and r["qp_prim_res_mean"] < 5e-3, r
+    assert r["qp_not_converged_frac"] < 0.3, r
