@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
+import os
 import time
 from pathlib import Path
 from typing import Sequence
@@ -89,7 +91,11 @@ def knn_accuracy(z: np.ndarray, labels: np.ndarray, families: Sequence[str], k: 
                            if np.any(labels == f)}}
 
 
-def latent_stats(sub: Path, maps: np.ndarray, labels: np.ndarray, families: Sequence[str], seed: int) -> dict:
+_LOAD_LOCK = threading.Lock()
+
+
+def latent_stats(sub: Path, maps: np.ndarray, labels: np.ndarray, families: Sequence[str], seed: int,
+                 n_jobs: int = -1) -> dict:
     """t-SNE embedding, its silhouette and the latent kNN accuracy of the run in `sub`, on the
     given held-out maps; cached in sub/latent_stats.json + sub/tsne.npz (keyed by the sample)."""
     from mjx_loco.vae import checkpoint as C
@@ -103,9 +109,10 @@ def latent_stats(sub: Path, maps: np.ndarray, labels: np.ndarray, families: Sequ
         with np.load(sub / "tsne.npz") as f:
             return dict(cached, embedding=f["embedding"])
     t0 = time.perf_counter()
-    vcfg, params = C.load(sub)
-    z = np.asarray(C.encode(params, vcfg, maps))
-    emb = figures.tsne_embed(z, seed=seed)
+    with _LOAD_LOCK:  # orbax restore + jit stay on one thread at a time; only t-SNE overlaps
+        vcfg, params = C.load(sub)
+        z = np.asarray(C.encode(params, vcfg, maps))
+    emb = figures.tsne_embed(z, seed=seed, n_jobs=n_jobs)
     stats = {"key": key, "latent": vcfg.latent, "tsne": figures.silhouettes(emb, labels, families),
              "knn": knn_accuracy(z, labels, families, seed=seed), "time_s": time.perf_counter() - t0}
     np.savez(sub / "tsne.npz", embedding=emb.astype(np.float32), labels=labels)
@@ -195,8 +202,22 @@ def run_ablation(base_cfg, out: Path, *, group: str = "all", runs: list[dict] | 
         d1 = data_by_n.get(1) or train.make_data(train_ds, held_ds, 1, info)
         idx = _stratified(d1.held.labels, tsne_points, base_cfg.seed)
         maps, labels = d1.held.inputs(idx), d1.held.labels[idx]
-        for name in sorted(latent_runs, key=lambda n: names[n]["latent"]):
-            stats[name] = latent_stats(out / name, maps, labels, d1.families, base_cfg.seed)
+        order = sorted(latent_runs, key=lambda n: names[n]["latent"])
+        # The 7 t-SNEs are independent host work (51 s serially on a GPU host); one thread per run
+        # overlaps them, since sklearn's Barnes-Hut gradient runs outside the GIL. On a small CPU
+        # (CI, 2 cores) threads would only contend, so it stays serial there.
+        workers = min(len(order), max(1, (os.cpu_count() or 1) // 2))
+        if workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+            with ThreadPoolExecutor(workers) as pool:
+                jobs = max(1, (os.cpu_count() or 1) // workers)
+                futs = {n: pool.submit(latent_stats, out / n, maps, labels, d1.families, base_cfg.seed, jobs)
+                        for n in order}
+                stats = {n: futs[n].result() for n in order}
+        else:
+            for name in order:
+                stats[name] = latent_stats(out / name, maps, labels, d1.families, base_cfg.seed)
+        call["tsne_workers"] = int(workers)
         embs = {f"m = {names[n]['latent']}": stats[n]["embedding"] for n in stats}
         files.append(figures.tsne_plot(embs, labels, d1.families, out / "fig6_tsne.png", dpi=dpi,
                                        title=f"t-SNE of {len(idx)} held-out latents μ by terrain type "

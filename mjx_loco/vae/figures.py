@@ -106,7 +106,7 @@ def loss_curves(runs: Mapping[str, Mapping], path: str | Path, *, key: str = "to
     return path
 
 
-def tsne_embed(z: np.ndarray, *, seed: int = 0, perplexity: float = 30.0) -> np.ndarray:
+def tsne_embed(z: np.ndarray, *, seed: int = 0, perplexity: float = 30.0, n_jobs: int = -1) -> np.ndarray:
     """(N, m) latents -> (N, 2) t-SNE embedding (sklearn, all CPU cores: it runs on the host)."""
     from sklearn.manifold import TSNE
 
@@ -116,7 +116,7 @@ def tsne_embed(z: np.ndarray, *, seed: int = 0, perplexity: float = 30.0) -> np.
     # per iteration for 60 points inside pytest); the exact O(N^2) method is plain numpy and cheap for small N.
     method = "exact" if len(z) <= 500 else "barnes_hut"
     return TSNE(n_components=2, perplexity=perp, init="pca", random_state=seed, method=method,
-                n_jobs=-1).fit_transform(z)
+                n_jobs=n_jobs).fit_transform(z)
 
 
 def silhouettes(emb: np.ndarray, labels: np.ndarray, families: Sequence[str]) -> dict:
