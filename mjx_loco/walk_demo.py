@@ -241,7 +241,7 @@ def _summary(cfg: WalkConfig, env_cfg: EnvConfig, planner_cfg: PlannerConfig, pa
     out = {"config": config_to_dict(cfg), "planner": config_to_dict(planner_cfg),
            "env": {"controller": env_cfg.controller, "qp_iters": env_cfg.qp.iters,
                    "n_substeps": env_cfg.n_substeps, "step_duration": env_cfg.step_duration,
-                   "closed_chain": env_cfg.closed_chain},
+                   "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode},
            "steps": cfg.steps, "complete": complete, "families": {}}
     for i, f in enumerate(REPORT_FAMILIES):
         if f not in cfg.families:
@@ -316,6 +316,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                    help="stop after the chunk that crosses this many seconds (0 = none; full preset: 420)")
     p.add_argument("--families", default=None, help="comma-separated subset of " + ",".join(REPORT_FAMILIES))
     p.add_argument("--qp-iters", type=int, default=None, help="warm ADMM iterations per physics step")
+    chain = p.add_mutually_exclusive_group()
+    chain.add_argument("--closed-chain", dest="closed_chain", action="store_true", default=None,
+                       help="the closed-chain robot (toe rods closed by MJCF connect equalities)")
+    chain.add_argument("--open-chain", dest="closed_chain", action="store_false",
+                       help="the open-chain robot")
+    p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: hard (default) | soft")
     p.add_argument("--perceptive", action="store_true",
                    help="planner lands at the observed terrain height (raw height map), instead of blind")
     args = p.parse_args(argv)
@@ -332,6 +338,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.qp_iters is not None:
         check(args.qp_iters >= 0, f"--qp-iters {args.qp_iters} must be >= 0")
         env_cfg = replace_config(env_cfg, {"qp": dataclasses.replace(env_cfg.qp, iters=args.qp_iters)})
+    if args.closed_chain is not None:
+        env_cfg = replace_config(env_cfg, {"closed_chain": args.closed_chain})
+    if args.contact_mode is not None:
+        check(args.contact_mode in ("hard", "soft"), f"unknown --contact-mode {args.contact_mode!r}; allowed: hard, soft")
+        env_cfg = dataclasses.replace(env_cfg, tsid=dataclasses.replace(env_cfg.tsid, contact_mode=args.contact_mode))
     run = prepare_run_dir(args.run or f"runs/walk-{args.preset}", force=args.force)
     res = run_walk(cfg, env_cfg, PlannerConfig(perceptive=args.perceptive), out_path=Path(run) / "walk.json")
     res["preset"] = args.preset

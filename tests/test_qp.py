@@ -174,7 +174,8 @@ def test_iteration_count_matches_numpy_reference(random_batch):
     xs = {}
     for k in (7, 30):
         sol = solve(*args, QPSettings(iters=k, **PLAIN))
-        xr, zr, yr = ref.numpy_admm(P[i], q[i], A[i], l[i], u[i], k, rho=QPSettings().rho)
+        # float32 solves cap cond(K) at 1e6 (admm._factor's guard); the reference does the same
+        xr, zr, yr = ref.numpy_admm(P[i], q[i], A[i], l[i], u[i], k, rho=QPSettings().rho, max_cond=1e6)
         np.testing.assert_allclose(np.asarray(sol.x[0]), xr, rtol=2e-3, atol=2e-4)
         np.testing.assert_allclose(np.asarray(sol.y[0]), yr, rtol=2e-3, atol=2e-4)
         assert int(sol.iters[0]) == k
@@ -289,3 +290,41 @@ def test_bench_quick(tmp_path):
         assert key in row
     assert row["cold"]["nonfinite"] == 0 and row["warm"]["nonfinite"] == 0
     assert row["cold"]["qps_per_s"] > 0
+
+
+def _hills_fall_qp():
+    from pathlib import Path
+    with np.load(Path(__file__).parent / "data" / "tsid_qp_hills_fall.npz") as f:
+        return {k: f[k] for k in f.files}
+
+
+def test_ill_conditioned_infeasible_qp_stays_bounded():
+    """A TSID QP from a robot falling on hills (closed loop, session 3): primal infeasible (OSQP
+    says so) and cond(K) = 8.5e7 at σ = 1e-6. Without the conditioning guard, float32 S had an
+    eigenvalue μ(ρ^½ S ρ^½) = 2.22 > 1, and 25 iterations grew x to 1e10-1e13 (warm or cold);
+    100 iterations overflowed. With it, x stays at the scale of the warm start (|x| ~ 3e3)."""
+    from mjx_loco.qp import admm
+
+    d = _hills_fall_qp()
+    args = [jnp.asarray(d[k], jnp.float32)[None] for k in ("P", "q", "A", "l", "u")]
+    scale = np.abs(d["wx"]).max()
+    warm = QPWarmStart(x=d["wx"][None], z=d["wz"][None], y=d["wy"][None], rho=np.full(1, 0.01))
+    for settings, w in ((WARM, warm), (WARM, None), (QPSettings.warm(100), None)):
+        sol = solve(*args, settings, warm=w)
+        assert np.all(np.isfinite(np.asarray(sol.x)))
+        assert np.abs(np.asarray(sol.x)).max() < 10 * scale, (settings.iters, np.abs(np.asarray(sol.x)).max())
+        assert float(sol.prim_res[0]) < 100.0
+    # the guard's invariant: the computed ρ^½ S ρ^½ has no eigenvalue above 1 by more than rounding
+    P, q, A, l, u = args
+    Ps, qs, As, D, E, c = admm._ruiz(P, q, A, 10)
+    ls, us = E * l, E * u
+    free = (l <= -1e20) & (u >= 1e20)
+    eq = (us - ls < admm.RHO_TOL) & ~free
+    rv = admm._rho_vector(jnp.full((1,), 0.01), eq, free, WARM)
+    F = admm._factor(Ps, qs, jnp.zeros_like(qs), As, rv, WARM.sigma, 1e6)
+    r = np.sqrt(np.asarray(rv[0], np.float64))
+    M = r[:, None] * np.asarray(F.S[0], np.float64) * r[None, :]
+    assert np.linalg.eigvalsh(0.5 * (M + M.T)).max() < 1.05
+    F0 = admm._factor(Ps, qs, jnp.zeros_like(qs), As, rv, WARM.sigma, 1e30)   # guard off: the bug
+    M0 = r[:, None] * np.asarray(F0.S[0], np.float64) * r[None, :]
+    assert np.linalg.eigvalsh(0.5 * (M0 + M0.T)).max() > 1.25

@@ -16,7 +16,7 @@ from mjx_loco.control import trajectories as TR
 from mjx_loco.control import tsid as T
 from mjx_loco.qp import solve
 
-CFG = T.TSIDConfig()
+CFG = T.TSIDConfig(contact_mode="hard")   # the paper's hard stance rows; test_soft_contact_mode covers "soft"
 STANCES = {"double": (1.0, 1.0), "left": (1.0, 0.0), "flight": (0.0, 0.0)}
 
 
@@ -184,7 +184,7 @@ def test_qp_solution_satisfies_mujoco_inverse_dynamics(setup, stance_name):
     for seed in (1, 2):
         d, refs = S.random_state(seed)
         qp, aux, _ = S.build(mjx.put_data(S.m, d), refs, jnp.array(stance))
-        n, mrows = S.tm.n_x, S.tm.n_rows
+        n, mrows = S.tm.n_x, S.tm.rows(CFG)
         assert qp.P.shape == (n, n) and qp.A.shape == (mrows, n)
         x = _osqp(qp)
         _check_against_c(S, d, qp, aux, x, stance, tol_dyn=2e-3, tol_acc=1e-4, tol_ineq=1e-3)
@@ -198,7 +198,7 @@ def test_qp_solution_satisfies_mujoco_inverse_dynamics(setup, stance_name):
 
 # ------------------------------------------------------------------------------- closed loop
 
-WARM = T.controller_qp_settings(25)
+WARM = T.controller_qp_settings()
 
 
 def _closed_loop(S, n_stand, n_steps, kicks):
@@ -309,3 +309,54 @@ def test_stepping_in_place(closed_loop_open):
     # the swing foot follows its reference (a 6 cm apex) to within a couple of cm
     assert np.abs(swing - ref).max(axis=1).mean() < 0.02
     assert swing[:, 2].max() > 0.04
+
+
+def test_soft_contact_mode(setup):
+    """contact_mode='soft' (stance-foot rows as a w_contact-weighted cost): on feasible states it
+    matches the hard QP (torques within 0.05 Nm, stance feet accelerating < 0.01 m/s^2 / rad/s^2);
+    with the torque limits cut to 5 % the hard QP is primal infeasible (OSQP) but the soft one
+    still solves, which is why the option exists (see TSIDConfig.contact_mode)."""
+    import dataclasses
+
+    S = setup
+    soft = dataclasses.replace(CFG, contact_mode="soft")
+    assert S.tm.rows(soft) == S.tm.rows(CFG) - 12
+
+    @jax.jit
+    def build_soft(dx, refs, stance):
+        dx = mjx.fwd_velocity(S.mx, mjx.fwd_position(S.mx, dx))
+        return T.build_qp(S.tm, soft, S.mx, dx, refs, stance)
+
+    nu = S.m.nu
+    for seed, stance in ((1, (1.0, 1.0)), (2, (1.0, 0.0))):
+        d, refs = S.random_state(seed)
+        qh, auxh, _ = S.build(mjx.put_data(S.m, d), refs, jnp.array(stance))
+        qs, auxs = build_soft(mjx.put_data(S.m, d), refs, jnp.array(stance))
+        assert qs.A.shape == (S.tm.rows(soft), S.tm.n_x)
+        xh, xs = _osqp(qh), _osqp(qs)
+        th = np.asarray(T.torques(auxh, jnp.asarray(xh, jnp.float32)))
+        ts = np.asarray(T.torques(auxs, jnp.asarray(xs, jnp.float32)))
+        assert np.abs(ts - th).max() < 0.05
+        _, _, Jf, dJf, _ = _c_jacobians(S.m, d, S.info)
+        for k in range(2):
+            if stance[k]:
+                assert np.abs(Jf[k] @ xs[:S.m.nv] + dJf[k]).max() < 1e-2
+    # torque limits at 5 % and joint velocities x10 (large Jdot qd), double support: the torque
+    # rows are the last nu rows of both QPs
+    def cut(qp):
+        P, q, A, l, u = (np.asarray(a, np.float64).copy() for a in qp)
+        mid, half = (l[-nu:] + u[-nu:]) / 2, (u[-nu:] - l[-nu:]) / 2
+        l[-nu:], u[-nu:] = mid - 0.05 * half, mid + 0.05 * half
+        s = osqp.OSQP()
+        s.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(A), l, u, eps_abs=1e-7, eps_rel=1e-7,
+                max_iter=100000, verbose=False)
+        return s.solve().info.status
+
+    if S.info.closed_chain:
+        return   # its random state stays feasible at 5 % (the rods move less); the open chain shows the case
+    d, refs = S.random_state(1)
+    d.qvel[:] *= 10.0
+    qh, _, _ = S.build(mjx.put_data(S.m, d), refs, jnp.ones(2))
+    qs, _ = build_soft(mjx.put_data(S.m, d), refs, jnp.ones(2))
+    assert cut(qh).startswith("primal infeasible")
+    assert cut(qs) == "solved"

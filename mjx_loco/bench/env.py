@@ -228,7 +228,7 @@ def model_counts(env: LocoEnv) -> dict:
            "hfield_cells": int(env.tcfg.nx * env.tcfg.ny)}
     if tm is not None:
         qp = env.cfg.qp
-        out.update({"qp_n": int(tm.n_x), "qp_m": int(tm.n_rows), "qp_iters": int(qp.iters),
+        out.update({"qp_n": int(tm.n_x), "qp_m": int(tm.rows(env.cfg.tsid)), "qp_iters": int(qp.iters),
                     "qp_ruiz_iters": int(qp.scaling)})
     return out
 

@@ -1,18 +1,26 @@
 """Benchmark of the batched ADMM QP solver (issue 3). Not a test: it times, it does not assert.
 
     python -m mjx_loco.bench.qp [--quick] [--batches 4096,8192,16384] [--out DIR]
-                                [--pool 1024] [--osqp-n 500] [--reps 5] [--warm-iters 25]
+                                [--source controller|tsid_like] [--closed-chain]
+                                [--pool 1024] [--osqp-n 500] [--reps 5] [--warm-iters 50]
                                 [--accel-box] [--bandwidth GBPS]
 
-QPs: `--pool` TSID-shaped QPs from mjx_loco.qp.tsid_like.generate (MuJoCo C quantities of a
-12-joint biped; n = 30, m = 50, or m = 68 with --accel-box), tiled to each batch size (the
-GPU work does not depend on whether QPs repeat; accuracy is measured on the unique pool).
+QPs: `--pool` unique QPs, tiled to each batch size (the GPU work does not depend on whether QPs
+repeat; accuracy is measured on the unique pool). `--source`:
+  controller  the TSID controller's own QPs, mjx_loco.qp.controller_qps.controller_batch
+              (mjx_loco.control.tsid.build_qp at random states near the crouch, double / left /
+              right single support; open chain, contact_mode 'hard': n = 42, m = 70;
+              --closed-chain for the closed-chain robot). The default when mujoco-mjx imports.
+  tsid_like   the stand-in of mjx_loco.qp.tsid_like.generate (MuJoCo C quantities of a 12-joint
+              biped; n = 30, m = 50, or m = 68 with --accel-box). The default without mujoco-mjx.
+The OSQP baseline, the OSQP reference and the accuracy columns use the same pool.
 
 For each batch size it reports, for
   (a) cold: the solver's DEFAULT settings from a cold start, and
   (b) warm: the controller's setting (mjx_loco.control.tsid.controller_qp_settings(iters)),
       warm-started from the cold solution of a perturbed copy of each QP (q, l, u moved by
-      about 1 %: one millisecond of closed loop),
+      about 1 %: one millisecond of closed loop), with rho = TSIDConfig().qp_rho on the
+      controller's QPs (as tsid_step does; --warm-rho overrides),
 QPs/s (median of `--reps` timed calls after block_until_ready; the first call, which
 compiles, is reported apart), median / p99 of ||x - x_osqp||_inf / max(1, ||x_osqp||_inf)
 against OSQP at eps 1e-9, the number of non-finite entries and the flag counts.
@@ -55,13 +63,18 @@ def _parse(argv):
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--batches", default=None, help="comma-separated batch sizes (default 4096,8192,16384)")
     p.add_argument("--out", default="runs/bench-qp", help="directory for qp_bench.json")
+    p.add_argument("--source", default=None, choices=("controller", "tsid_like"),
+                   help="QPs: the controller's own (tsid.build_qp) or tsid_like's stand-in "
+                        "(default: controller when mujoco-mjx imports, else tsid_like)")
+    p.add_argument("--closed-chain", action="store_true", help="--source controller: the closed-chain robot")
     p.add_argument("--pool", type=int, default=None, help="unique QPs generated (default 1024)")
     p.add_argument("--osqp-n", type=int, default=None, help="QPs timed with OSQP (default 500)")
     p.add_argument("--reps", type=int, default=None, help="timed calls per setting (default 5)")
-    p.add_argument("--warm-iters", type=int, default=25, help="controller ADMM iterations (default 25)")
+    p.add_argument("--warm-iters", type=int, default=None,
+                   help="controller ADMM iterations (default: the controller's, tsid.controller_qp_settings)")
     p.add_argument("--warm-rho", type=float, default=None,
-                   help="override the warm start's rho (the controller uses TSIDConfig.qp_rho on its own QPs);"
-                        " default: keep the rho of the previous solution")
+                   help="override the warm start's rho; default: --source controller uses TSIDConfig().qp_rho"
+                        " as tsid_step does, tsid_like keeps the rho of the previous solution")
     p.add_argument("--perturb", type=float, default=0.01, help="relative size of the q/l/u perturbation")
     p.add_argument("--accel-box", action="store_true", help="add |qdd| <= 500 rows (m = 68)")
     p.add_argument("--bandwidth", type=float, default=None, help="memory bandwidth in GB/s (default: table)")
@@ -83,23 +96,55 @@ def _parse(argv):
     check(a.pool > 0, f"--pool {a.pool}: must be > 0")
     check(a.osqp_n > 0, f"--osqp-n {a.osqp_n}: must be > 0")
     check(a.reps > 0, f"--reps {a.reps}: must be > 0")
-    check(a.warm_iters >= 0, f"--warm-iters {a.warm_iters}: must be >= 0")
+    check(a.warm_iters is None or a.warm_iters >= 0, f"--warm-iters {a.warm_iters}: must be >= 0")
     check(a.perturb >= 0, f"--perturb {a.perturb}: must be >= 0")
     check(a.bandwidth is None or a.bandwidth > 0, f"--bandwidth {a.bandwidth}: must be > 0 (GB/s)")
+    if a.source is None:
+        a.source = "controller" if _have_mjx() else "tsid_like"
+    check(not (a.accel_box and a.source == "controller"),
+          "--accel-box: only with --source tsid_like (the controller's QP has no such rows)")
+    check(not (a.closed_chain and a.source == "tsid_like"), "--closed-chain: only with --source controller")
     return a
 
 
-def controller_settings(iters: int):
-    """The controller's warm-start QPSettings (mjx_loco.control.tsid), or the same thing built here
-    when the controller cannot be imported (it needs mujoco-mjx)."""
+def _have_mjx() -> bool:
+    try:
+        from mujoco import mjx  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def make_pool(source: str, n: int, seed: int, accel_box: bool = False, closed_chain: bool = False):
+    """`n` QPs (tsid_like.QPBatch, float64) from `source`, and a one-line description of them."""
+    if source == "controller":
+        if not _have_mjx():
+            raise UsageError("--source controller needs mujoco-mjx (pip install mujoco-mjx), or pass --source tsid_like")
+        from mjx_loco.qp import controller_qps
+
+        chain = "closed" if closed_chain else "open"
+        return (controller_qps.controller_batch(n, seed=seed, closed_chain=closed_chain),
+                f"mjx_loco.qp.controller_qps.controller_batch ({chain} chain, TSIDConfig() defaults)")
+    from mjx_loco.qp import tsid_like
+
+    return (tsid_like.generate(n, seed=seed, accel_box=accel_box),
+            f"mjx_loco.qp.tsid_like.generate (accel_box={accel_box})")
+
+
+def controller_settings(iters=None):
+    """The controller's warm-start QPSettings (mjx_loco.control.tsid; its iteration count unless
+    `iters` is given), or the same thing built here when the controller cannot be imported (it
+    needs mujoco-mjx)."""
+    kw = {} if iters is None else {"iters": iters}
     try:
         from mjx_loco.control.tsid import controller_qp_settings
 
-        return controller_qp_settings(iters=iters), "mjx_loco.control.tsid.controller_qp_settings"
+        return controller_qp_settings(**kw), "mjx_loco.control.tsid.controller_qp_settings"
     except ImportError:
         from mjx_loco.qp import QPSettings
 
-        return QPSettings.warm(iters, polish_rounds=0), "QPSettings.warm(iters, polish_rounds=0) (tsid import failed)"
+        return (QPSettings.warm(iters if iters is not None else 50, polish_rounds=0),
+                "QPSettings.warm(iters, polish_rounds=0) (tsid import failed)")
 
 
 def perturb(batch, rel: float, seed: int):
@@ -177,7 +222,6 @@ def _main(argv: Sequence[str] | None = None) -> None:
 
     from mjx_loco.qp import QPSettings, solve
     from mjx_loco.qp import reference as ref
-    from mjx_loco.qp import tsid_like
 
     dev = jax.devices()[0]
     dev_name = getattr(dev, "device_kind", str(dev))
@@ -201,16 +245,25 @@ def _main(argv: Sequence[str] | None = None) -> None:
 
     # ---- QPs and the OSQP reference ----------------------------------------------------------------
     try:
-        import mujoco  # noqa: F401  (tsid_like builds the QPs from MuJoCo C)
+        import mujoco  # noqa: F401  (both sources build the QPs from MuJoCo models)
         import osqp  # noqa: F401
     except ImportError as e:
         raise UsageError(f"the QP bench needs mujoco and osqp ({e}); install them (pip install mujoco osqp)") from None
     t0 = time.perf_counter()
-    pool = tsid_like.generate(a.pool, seed=a.seed, accel_box=a.accel_box)
+    pool, pool_desc = make_pool(a.source, a.pool, a.seed, accel_box=a.accel_box, closed_chain=a.closed_chain)
     prev = perturb(pool, a.perturb, a.seed + 1)
     t_gen = time.perf_counter() - t0
     n, m = pool.q.shape[1], pool.l.shape[1]
-    print(f"generated {a.pool} QPs (n={n}, m={m}) in {t_gen:.1f} s", flush=True)
+    result.update(source=a.source, source_detail=pool_desc, n=n, m=m, pool_s=t_gen)
+    warm_rho, result["warm_rho_source"] = a.warm_rho, "--warm-rho"
+    if warm_rho is None and a.source == "controller":
+        from mjx_loco.control.tsid import TSIDConfig
+
+        warm_rho, result["warm_rho_source"] = TSIDConfig().qp_rho, "TSIDConfig().qp_rho (as tsid_step)"
+    if warm_rho is None:
+        result["warm_rho_source"] = "the previous (cold) solution's rho"
+    result["warm_rho"] = warm_rho
+    print(f"generated {a.pool} QPs from {a.source} (n={n}, m={m}) in {t_gen:.1f} s", flush=True)
     t0 = time.perf_counter()
     r_ref = ref.osqp_solve(*pool.arrays, eps=1e-9)
     t_ref = time.perf_counter() - t0
@@ -255,7 +308,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
             row["cold"]["nonfinite"] = int((~np.isfinite(np.asarray(sol.x))).sum())
             # (b) warm: previous millisecond = cold solution of the perturbed QP
             prev_sol = jax.block_until_ready(cold_j(*old))
-            wrho = prev_sol.rho if a.warm_rho is None else jnp.full_like(prev_sol.rho, a.warm_rho)
+            wrho = prev_sol.rho if warm_rho is None else jnp.full_like(prev_sol.rho, warm_rho)
             wargs = cur + (prev_sol.x, prev_sol.z, prev_sol.y, wrho)
             wsol, wfirst, wmed, wts = _time_solve(warm_j, wargs, a.reps)
             row["warm"] = dict(first_call_s=wfirst, median_s=wmed, times_s=wts, qps_per_s=B / wmed,
@@ -290,6 +343,7 @@ def _table(result: dict, out: Path) -> None:
     print()
     print(f"device {result['device']}, jax {result['jax_version']} / jaxlib {result['jaxlib_version']}, "
           f"{result['date']}")
+    print(f"QPs: {result['source']} (n={result['n']}, m={result['m']}), {result['source_detail']}")
     print(f"floor: {fc['bytes_per_iter']} B and {fc['flops_per_iter']} FLOP per ADMM iteration per QP "
           f"(S is m x m float32); cold {fc['iters']} it, warm {fw['iters']} it")
     print(f"OSQP C, 1 core, eps 1e-3 cold: {o['qps_per_s_solve']:.0f} QPs/s, median {o['iters_median']:.0f} it, "

@@ -10,7 +10,7 @@ Model (paper eq. (5)-(7)), n = nv, m = nu:
 QP (eq. (7)) over x = [qdd (nv), f_c (3 per contact point, 4 points per foot), lambda (2 per planar connect)]:
     min  sum_i ||J_i qdd + Jdot_i qd - A_i||^2_{Q_i} + ||f_c - f_c*||^2_{R_f} + ||lambda||^2_{R_lambda}
     s.t. unactuated rows of the dynamics         (6 floating-base rows + passive joints)   [eq.]
-         stance foot spatial acceleration = 0     (6 rows per foot: full rank, see below)  [eq.]
+         stance foot spatial acceleration = 0     (6 rows per foot: full rank, see below)  [eq. or cost]
          loop closure                             (2 rows per planar connect, 3 otherwise)  [eq.]
          friction pyramid, 4 sides per point, in the foot frame                             [ineq.]
          0 <= f_n <= f_max (f_n = 0 on a swing foot: static shapes, no branching)          [ineq.]
@@ -25,8 +25,11 @@ Tasks (weights Q_i in TSIDConfig):
   swing foot ori.   flat, yaw = refs.foot_yaw (keeps the landing foot flat);
   posture           leg joints towards refs.posture with a small weight (regularises the
                     swing-leg redundancy and the null space).
-Stance foot: "target equal to its current position" is imposed as a hard constraint on the
-foot's spatial acceleration (6 rows, optionally with damping kd_contact). The 4 point forces
+Stance foot: "target equal to its current position" is imposed on the foot's spatial
+acceleration (6 rows, optionally with damping kd_contact): as equality constraints with
+contact_mode="hard" (the paper's form), or by default as the same rows in the cost with a weight
+100x the strongest task (contact_mode="soft": an L2-penalised slack, which keeps the QP feasible
+when the torque limits cannot hold the foot; see TSIDConfig). The 4 point forces
 (12 unknowns) act through the point Jacobians; constraining the 6 rigid-body rows instead of the
 12 point rows keeps the equality block full rank (4 coplanar points give rank 6 of 12).
 
@@ -92,6 +95,18 @@ class TSIDConfig:
     f_max: float = 600.0        # N per contact point (normal)
     f_min: float = 0.0          # N per stance contact point (normal)
     kd_contact: float = 0.0     # stance-foot velocity damping in the contact rows (1/s)
+    # "hard": the stance-foot acceleration rows are equality constraints (paper III-E).
+    # "soft": the same rows enter the cost with weight w_contact instead (= a hard constraint
+    # with an L2-penalised slack, eliminated). Why soft is the default: with hard rows the QP is
+    # primal infeasible whenever holding the stance foot needs more than the torque limits
+    # (on hills, 209 of 300 consecutive closed-loop QPs of one env were, per OSQP), and an
+    # infeasible QP gives no useful torques. Soft rows keep every QP feasible (the dynamics,
+    # cone and torque rows are always jointly feasible: qdd is free) and drop 12 rows (m 70 -> 58).
+    # Measured on an H100 (docs/results/walk_full_*_h100.json, 1024 flat envs, 9 s, 0.5 m/s):
+    # soft 99.9 % success, mean closed-loop primal residual 1.0e-3 (max 6.8); hard 99.0 %, 1.1e-2
+    # (max 157). On random feasible states the two give torques within 0.05 Nm (tests/test_tsid.py).
+    contact_mode: str = "soft"
+    w_contact: float = 1e3      # weight of the soft contact rows (100x the strongest task)
     kp_loop: float = 100.0      # Baumgarte terms on the loop closure (1/s^2, 1/s)
     kd_loop: float = 20.0
     # Conditioning (no effect on the solution): forces and loop forces are QP variables in units
@@ -109,6 +124,11 @@ class TSIDConfig:
     # disturbance) ADMM's duals grow without bound, and carrying them on kept every later
     # millisecond's QP at residuals ~1e20 (seen on hills), i.e. garbage torques until the fall.
     warm_reset_res: float = 10.0
+
+    def __post_init__(self):
+        if self.contact_mode not in ("soft", "hard"):
+            from mjx_loco.common import UsageError
+            raise UsageError(f"TSIDConfig.contact_mode={self.contact_mode!r}; allowed: soft, hard")
 
 
 @struct.dataclass
@@ -169,10 +189,11 @@ class TSIDModel:
     def n_x(self) -> int:
         return self.nv + 3 * self.n_points + self.n_lambda
 
-    @property
-    def n_rows(self) -> int:
+    def rows(self, cfg: "TSIDConfig") -> int:
+        """QP rows m under cfg (the 12 stance-contact rows only with contact_mode='hard')."""
         i = self.info
-        return (len(i.unactuated_dofs) + 12 + self.n_lambda + 5 * self.n_points + i.nu)
+        hard = 12 if cfg.contact_mode == "hard" else 0
+        return len(i.unactuated_dofs) + hard + self.n_lambda + 5 * self.n_points + i.nu
 
 
 def make_tsid_model(m: mujoco.MjModel, info: Optional[RobotInfo] = None) -> TSIDModel:
@@ -533,7 +554,11 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     Jf = jnp.concatenate([kin.J_foot[0], kin.J_foot[1]]) * jnp.repeat(stance, 6)[:, None]
     bf = (-jnp.concatenate([kin.dJ_foot[0], kin.dJ_foot[1]])
           - cfg.kd_contact * jnp.concatenate([kin.foot_vel[0], kin.foot_vel[1]])) * jnp.repeat(stance, 6)
-    rows_A.append(jnp.concatenate([Jf, jnp.zeros((12, nf + nl))], axis=1)); rows_l.append(bf); rows_u.append(bf)
+    if cfg.contact_mode == "hard":
+        rows_A.append(jnp.concatenate([Jf, jnp.zeros((12, nf + nl))], axis=1)); rows_l.append(bf); rows_u.append(bf)
+    else:   # w_c ||Jf qdd - bf||^2 in the cost (zero rows of a swing foot add nothing)
+        P = P.at[:nv, :nv].add(cfg.w_contact * _mm(Jf.T, Jf))
+        q = q.at[:nv].add(-cfg.w_contact * _mm(Jf.T, bf))
     # loop closure (Baumgarte-stabilised): N qdd = -Ndot qd - kp err - kd N qd
     if nl:
         bl = -kin.dN - cfg.kp_loop * kin.loop_err - cfg.kd_loop * _mm(kin.N_rows, qd)
@@ -605,9 +630,16 @@ def _default_solve():
     return solve
 
 
-def controller_qp_settings(iters: int = 25, **kw):
+def controller_qp_settings(iters: int = 50, **kw):
     """mjx_loco.qp settings for the 1 kHz loop: warm-started from the previous millisecond, a
-    fixed small ADMM budget, no rho re-estimation and no polishing (an (n+m)^2 LU per QP)."""
+    fixed small ADMM budget, no rho re-estimation and no polishing (an (n+m)^2 LU per QP).
+
+    Why 50 iterations: in closed loop on flat ground (4 envs, 3 s, hard contact rows) the mean
+    primal residual was 3.3e-3 at 25 and 1.1e-3 at 50; on a recorded 300-QP walking chain, 25 -> 50
+    halves the error against OSQP. The warm solve is dominated by its per-QP setup (scaling,
+    factorisation, S = A K^-1 A^T), so the extra iterations cost less than their share suggests
+    (BENCHMARKS.md). ρ stays at TSIDConfig.qp_rho = 0.01: ρ = 1e-3 looked better on the recorded
+    chain but gave residual spikes up to 7 at touchdowns, and falls, in closed loop."""
     from mjx_loco.qp import QPSettings
     kw.setdefault("polish_rounds", 0)
     return QPSettings.warm(iters, **kw)
@@ -635,7 +667,8 @@ def tsid_step(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: 
     if warm is not None and getattr(warm, "prim_res", None) is not None:
         from mjx_loco.qp import FLAGS_FAILED
         bad = ~(warm.prim_res <= cfg.warm_reset_res) | ((warm.flags & FLAGS_FAILED) != 0)
-        warm = warm.replace(z=jnp.where(bad, 0.0, warm.z), y=jnp.where(bad, 0.0, warm.y))
+        # the proximal centre x goes too: a cold start has x_c = 0, and a garbage x_c is as bad as garbage y
+        warm = warm.replace(x=jnp.where(bad, 0.0, warm.x), z=jnp.where(bad, 0.0, warm.z), y=jnp.where(bad, 0.0, warm.y))
     sol = solve(qp.P, qp.q, qp.A, qp.l, qp.u, warm=warm, **kwargs)
     x = sol.x
     lim = jnp.array(tm.info.torque_limits)

@@ -100,6 +100,9 @@ class QPSettings:
     iters: int = 400                 # total ADMM iterations (fixed; no early exit)
     rho: float = 1e-2                # initial ρ of inequality rows (scaled problem); OSQP: 0.1 (see below)
     sigma: float = 1e-6              # proximal regularisation of K (scaled problem); OSQP default
+    # cap on cond(K) (σ is raised per QP to reach it, see _factor); None = 1e6 in float32
+    # (error of S ~ ε·cond ≈ 0.06, far from the divergence at 2/α - 1), 1e12 in float64
+    max_cond: Optional[float] = None
     alpha: float = 1.6               # over-relaxation; OSQP default
     rho_eq_scale: float = 1e3        # ρ_eq = rho_eq_scale·ρ on equality rows; OSQP's RHO_EQ_OVER_RHO_INEQ
     rho_min: float = RHO_MIN         # ρ of free rows
@@ -136,6 +139,8 @@ class QPSettings:
             bad(f"QPSettings.rho={self.rho!r}; must be > 0")
         if not self.sigma > 0:
             bad(f"QPSettings.sigma={self.sigma!r}; must be > 0")
+        if self.max_cond is not None and not self.max_cond > 1:
+            bad(f"QPSettings.max_cond={self.max_cond!r}; must be > 1 or None")
         if not 0 < self.alpha < 2:
             bad(f"QPSettings.alpha={self.alpha!r}; must be in (0, 2)")
         if not (isinstance(self.scaling, int) and self.scaling >= 0):
@@ -255,23 +260,39 @@ def _ruiz(P, q, A, iters):
 
 class _Factor(struct.PyTreeNode):
     S: jax.Array      # (B, m, m)  A K^-1 A^T
-    cvec: jax.Array   # (B, m)     -A K^-1 q
+    cvec: jax.Array   # (B, m)     -A K^-1 q_eff
     Linv: jax.Array   # (B, n, n)  chol(K)^-1 (lower triangular)
     Bt: jax.Array     # (B, n, m)  L^-1 A^T
-    b: jax.Array      # (B, n)     L^-1 q
+    b: jax.Array      # (B, n)     L^-1 q_eff
+    sig: jax.Array    # (B,)       the σ in K (settings.sigma, raised by the conditioning guard)
     bad: jax.Array    # (B,)       factorisation failed
 
 
-def _factor(P, q, A, rho_vec, sigma):
-    """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q."""
+def _factor(P, q, xc, A, rho_vec, sigma, max_cond):
+    """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
+    with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
+
+    Conditioning guard: ADMM is non-expansive only if every eigenvalue μ of ρ^½ S ρ^½ lies in
+    [0, 1] (exactly, S ≤ ρ^-1), and the equality-row iteration y ← (I - αρS) y + ... diverges
+    once αμ > 2. In float32, S carries an error of about ε·cond(K): on a TSID QP of a robot
+    falling on hills, cond(K) was 8.5e7 with σ = 1e-6 and ρ_eq = 10, the computed S had μ = 2.22,
+    and 25 iterations grew x to 1e10 (float64 gives μ ≤ 1 - 3e-8). So σ is raised per QP to
+    ‖K‖_∞ / max_cond (a Gershgorin bound on λ_max), which caps cond(K) at max_cond. With the
+    proximal term the fixed point is still the QP's solution; only the convergence of flat
+    directions slows, and only on QPs that need it.
+    """
     n = q.shape[-1]
     eye = jnp.eye(n, dtype=q.dtype)
-    K = P + sigma * eye + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
+    K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
+    kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=-1), axis=-1)
+    sig = jnp.maximum(sigma, kmax / max_cond)
+    sig = jnp.where(jnp.isfinite(sig), sig, sigma)
+    K = K0 + sig[:, None, None] * eye
     L = jnp.linalg.cholesky(K)
     bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
     # Replace a failed factor by the Cholesky factor of diag(K) (regularised): keeps the
     # iteration finite; the QP is flagged.
-    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sigma))
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sig[:, None]))
     dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
     L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
     # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
@@ -280,21 +301,27 @@ def _factor(P, q, A, rho_vec, sigma):
     rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
     W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
     Bt, Linv = W[..., :m], W[..., m:]
-    b = _mv(Linv, q)
+    b = _mv(Linv, q - sig[:, None] * xc)
     S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
     cvec = -_mtv(Bt, b)
-    return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, bad=bad)
+    return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad)
 
 
-def _set_q(F: _Factor, q):
-    """Same K, new linear term: b = L^-1 q, c = -A K^-1 q (one triangular solve + matvec)."""
-    b = _mv(F.Linv, q)
+def _set_q(F: _Factor, q, xc):
+    """Same K, new proximal centre: b = L^-1 (q - σ x_c), c = -A K^-1 (q - σ x_c)."""
+    b = _mv(F.Linv, q - F.sig[:, None] * xc)
     return F.replace(b=b, cvec=-_mtv(F.Bt, b))
 
 
 def _x_from_w(F: _Factor, w):
     """x̃ = K^-1 (A^T w - q) = L^-T (Bt w - b)."""
     return _mtv(F.Linv, _mv(F.Bt, w) - F.b)
+
+
+def _max_cond(settings, dtype) -> float:
+    if settings.max_cond is not None:
+        return float(settings.max_cond)
+    return 1e12 if jnp.dtype(dtype) == jnp.float64 else 1e6
 
 
 def _rho_vector(rho, is_eq, is_free, settings):
@@ -392,7 +419,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
             segs.append((start == 0 and bool(segs), min(seg, n_it - start)))
     y_prev = y
     rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-    F = _factor(Ps, qs - settings.sigma * xc, As, rho_vec, settings.sigma)
+    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype))
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -401,12 +428,12 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
             rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-            F = _factor(Ps, qs - settings.sigma * xc, As, rho_vec, settings.sigma)
+            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype))
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):
             xc = _x_from_w(F, rho_vec * z - y)
-            return _set_q(F, qs - settings.sigma * xc), rho, rho_vec, fbad
+            return _set_q(F, qs, xc), rho, rho_vec, fbad
 
         if isinstance(is_rho, bool):
             return (rho_update if is_rho else prox)(F, rho, rho_vec, fbad)

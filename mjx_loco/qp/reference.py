@@ -64,10 +64,11 @@ def rel_err(x, x_ref):
 
 
 def numpy_admm(P, q, A, l, u, iters, rho=0.1, sigma=1e-6, alpha=1.6, rho_eq_scale=1e3, rho_min=1e-6,
-               z0=None, y0=None, inf_bound=1e20):
+               z0=None, y0=None, inf_bound=1e20, max_cond=None):
     """Unscaled condensed ADMM (no Ruiz scaling, no ρ update) for one QP, float64.
 
-    Same iteration as admm._admm_loop with QPSettings(scaling=0, rho_updates=()).
+    Same iteration as admm._admm_loop with QPSettings(scaling=0, rho_updates=()), including its
+    conditioning guard when `max_cond` is given (σ raised to ||K||_inf / max_cond, see admm._factor).
     Returns (x, z, y).
     """
     P, q, A, l, u = (np.asarray(a, np.float64) for a in (P, q, A, l, u))
@@ -77,7 +78,10 @@ def numpy_admm(P, q, A, l, u, iters, rho=0.1, sigma=1e-6, alpha=1.6, rho_eq_scal
     free = (l <= -inf_bound) & (u >= inf_bound)
     eq = (u - l < 1e-4) & ~free
     r = np.where(free, rho_min, np.where(eq, rho_eq_scale * rho, rho))
-    K = 0.5 * (P + P.T) + sigma * np.eye(n) + A.T @ (r[:, None] * A)
+    K0 = 0.5 * (P + P.T) + A.T @ (r[:, None] * A)
+    if max_cond is not None:
+        sigma = max(sigma, np.abs(K0).sum(axis=1).max() / max_cond)
+    K = K0 + sigma * np.eye(n)
     Kinv = np.linalg.inv(K)
     S = A @ Kinv @ A.T
     c = -A @ Kinv @ q

@@ -1,0 +1,62 @@
+"""The TSID controller's own QPs (mjx_loco.qp.controller_qps): shapes, OSQP feasibility, and the
+cold default solver's accuracy on them (the issue's median target, 1e-3)."""
+import numpy as np
+import pytest
+
+from mjx_loco.control.tsid import TSIDConfig
+from mjx_loco.qp import reference as ref
+from mjx_loco.qp import solve, tsid_like
+from mjx_loco.qp.controller_qps import STANCE_OF, context, controller_batch
+
+NB = 16
+
+
+@pytest.fixture(scope="module")
+def batch():
+    b = controller_batch(NB, seed=0)
+    return b, ref.osqp_solve(*b.arrays, eps=1e-9)
+
+
+def test_controller_qp_shapes_and_stances(batch):
+    b, _ = batch
+    tm, cfg = context().tm, TSIDConfig()
+    n, m = tm.n_x, tm.rows(cfg)
+    assert cfg.contact_mode == "hard" and (n, m) == (42, 70)
+    assert b.P.shape == (NB, n, n) and b.q.shape == (NB, n) and b.A.shape == (NB, m, n)
+    assert b.l.shape == b.u.shape == (NB, m)
+    assert all(a.dtype == np.float64 for a in b.arrays)
+    assert np.isfinite(b.P).all() and np.isfinite(b.q).all() and np.isfinite(b.A).all()
+    # only the friction-pyramid lower bounds are infinite (-inf, as build_qp gives them)
+    assert not np.isnan(b.l).any() and not np.isnan(b.u).any() and np.isfinite(b.u).all()
+    assert (np.isinf(b.l).sum(1) == 4 * tm.n_points).all() and (b.l[np.isinf(b.l)] < 0).all()
+    assert np.all(b.l <= b.u)
+    # double, left and right single support all present; swing-foot points get f_n <= 0
+    assert set(b.variant) == {tsid_like.VARIANTS.index(v) for v in ("double", "single_left", "single_right")}
+    nu = tm.info.nu
+    fn_u = b.u[:, m - nu - tm.n_points:m - nu]            # normal-force rows (before the torque rows)
+    per_foot = tm.n_points // 2
+    for i, v in enumerate(b.variant):
+        st = np.repeat(STANCE_OF[tsid_like.VARIANTS[v]], per_foot)
+        np.testing.assert_allclose(fn_u[i], st * cfg.f_max / cfg.force_scale, rtol=1e-6)
+    # same seed, same QPs
+    b2 = controller_batch(NB, seed=0)
+    for x, y in zip(b.arrays, b2.arrays):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_controller_qps_feasible_for_osqp(batch):
+    b, r = batch
+    assert r.solved.all(), r.status
+    ax = np.einsum("bij,bj->bi", b.A, r.x)
+    assert np.all(ax >= b.l - 1e-6) and np.all(ax <= b.u + 1e-6)
+
+
+def test_cold_default_accuracy_on_controller_qps(batch):
+    """The issue's median target for the solver's cold DEFAULT settings, float32, on the QPs the
+    controller actually solves (n 42, m 70), against OSQP at 1e-9."""
+    b, r = batch
+    sol = solve(*b.as_f32().arrays)
+    x = np.asarray(sol.x)
+    assert np.isfinite(x).all()
+    err = ref.rel_err(x, r.x)
+    assert np.median(err) <= 1e-3, (np.median(err), err.max())
