@@ -134,7 +134,11 @@ class EnvConfig:
     touchdown_force: float = 50.0               # N, vertical force on the swing foot that counts as contact
     # low level
     controller: str = "tsid"                    # 'tsid' (III-E) or 'pd' (joint PD to the crouch: standing)
-    closed_chain: bool = False
+    # The closed-chain robot (toe rods closed by MJCF connect equalities) is the default: by the
+    # issue's rule it is, unless it costs more than 30 % of throughput. It cost 20 % on an H100
+    # (0.796x the open chain's controlled env at 4096 envs, docs/bench/h100-s3/bench_env.json)
+    # and walked as well (98.9 % of 1024 flat envs, docs/results/walk_full_closed_h100.json).
+    closed_chain: bool = True
     pd_kp: float = 300.0
     pd_kd: float = 10.0
     tsid: tsid_lib.TSIDConfig = tsid_lib.TSIDConfig()

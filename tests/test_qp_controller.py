@@ -1,5 +1,5 @@
 """The TSID controller's own QPs (mjx_loco.qp.controller_qps): shapes, OSQP feasibility, and the
-cold default solver's accuracy on them (the issue's median target, 1e-3)."""
+cold default solver's accuracy on them (the issue's targets: median 1e-3, p99 1e-2)."""
 import numpy as np
 import pytest
 
@@ -21,7 +21,7 @@ def test_controller_qp_shapes_and_stances(batch):
     b, _ = batch
     tm, cfg = context().tm, TSIDConfig()
     n, m = tm.n_x, tm.rows(cfg)
-    assert cfg.contact_mode == "hard" and (n, m) == (42, 70)
+    assert (n, m) == (42, 70 if cfg.contact_mode == "hard" else 58)
     assert b.P.shape == (NB, n, n) and b.q.shape == (NB, n) and b.A.shape == (NB, m, n)
     assert b.l.shape == b.u.shape == (NB, m)
     assert all(a.dtype == np.float64 for a in b.arrays)
@@ -51,12 +51,17 @@ def test_controller_qps_feasible_for_osqp(batch):
     assert np.all(ax >= b.l - 1e-6) and np.all(ax <= b.u + 1e-6)
 
 
-def test_cold_default_accuracy_on_controller_qps(batch):
-    """The issue's median target for the solver's cold DEFAULT settings, float32, on the QPs the
-    controller actually solves (n 42, m 70), against OSQP at 1e-9."""
-    b, r = batch
+def test_cold_default_accuracy_on_controller_qps():
+    """The issue's targets for the solver's cold DEFAULT settings, float32, on the QPs the
+    controller actually solves (default TSIDConfig, a third in each stance), against OSQP at
+    1e-9: median <= 1e-3 and p99 <= 1e-2 over 192 QPs, 0 non-finite. (On this draw p99 was
+    1.1e-2 at 800 iterations, and above 1e-2 at 400, the default until session 3:
+    single-support QPs converge slowly.)"""
+    b = controller_batch(192, seed=1)
+    r = ref.osqp_solve(*b.arrays, eps=1e-9)
+    assert r.solved.all(), r.status
     sol = solve(*b.as_f32().arrays)
     x = np.asarray(sol.x)
     assert np.isfinite(x).all()
     err = ref.rel_err(x, r.x)
-    assert np.median(err) <= 1e-3, (np.median(err), err.max())
+    assert np.median(err) <= 1e-3 and np.percentile(err, 99) <= 1e-2, (np.median(err), np.percentile(err, 99))

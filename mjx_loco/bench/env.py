@@ -655,7 +655,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     check(budget > 0, f"--budget-s {budget} must be > 0")
     workers = args.compile_workers if args.compile_workers is not None else (4 if _compat.on_gpu() else 2)
     check(workers >= 1, f"--compile-workers {workers} must be >= 1")
-    base = EnvConfig()
+    # the size sweep and the breakdown run the open chain; the closed chain (the env default since
+    # the third session) is the comparison group at --breakdown-envs, as the 30 % rule needs
+    base = dataclasses.replace(EnvConfig(), closed_chain=False)
     if args.qp_iters is not None:
         check(args.qp_iters >= 0, f"--qp-iters {args.qp_iters} must be >= 0")
         base = dataclasses.replace(base, qp=dataclasses.replace(base.qp, iters=args.qp_iters))

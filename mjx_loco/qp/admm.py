@@ -92,12 +92,14 @@ class QPSettings:
     eigenvalues near σ = 1e-6. ADMM alone converges slowly along those flat directions, so
     accuracy comes from polishing (an active-set KKT solve) seeded by ADMM: a smaller initial ρ
     (1e-2; OSQP's 0.1 + its ρ rule converged worse on them) with five ρ re-estimations and
-    400 iterations to recover on other QPs (random box-constrained ones need ρ ~ 0.4 and
-    200 iterations left too many with a wrong active set), six polishing rounds
+    1200 iterations to recover on other QPs (random box-constrained ones need ρ ~ 0.4 and
+    200 iterations left too many with a wrong active set; on the controller's own QPs in single
+    support, whose swing-leg directions are flat, 400 and 800 iterations left the p99 error
+    above 1e-2 in tests/test_qp_controller.py's draw), six polishing rounds
     (primal-dual active-set updates) and ten refinement steps (δ = 1e-6 is also near those
     eigenvalues, so OSQP's 3 steps leave a visible bias).
     """
-    iters: int = 400                 # total ADMM iterations (fixed; no early exit)
+    iters: int = 1200                # total ADMM iterations (fixed; no early exit)
     rho: float = 1e-2                # initial ρ of inequality rows (scaled problem); OSQP: 0.1 (see below)
     sigma: float = 1e-6              # proximal regularisation of K (scaled problem); OSQP default
     # cap on cond(K) (σ is raised per QP to reach it, see _factor); None = 1e6 in float32
@@ -107,7 +109,7 @@ class QPSettings:
     rho_eq_scale: float = 1e3        # ρ_eq = rho_eq_scale·ρ on equality rows; OSQP's RHO_EQ_OVER_RHO_INEQ
     rho_min: float = RHO_MIN         # ρ of free rows
     scaling: int = 10                # Ruiz equilibration iterations (0 = off); OSQP default 10
-    rho_updates: Tuple[int, ...] = (50, 100, 150, 200, 300)  # ρ re-estimated after these iterations (refactors K)
+    rho_updates: Tuple[int, ...] = (50, 100, 150, 200, 300, 400, 600, 800, 1000)  # ρ re-estimated (refactors K)
     eps_abs: float = 1e-3            # only for FLAG_NOT_CONVERGED (OSQP defaults)
     eps_rel: float = 1e-3
     eps_prim_inf: float = 1e-4       # only for FLAG_PRIMAL_INFEASIBLE (OSQP default)
@@ -635,8 +637,8 @@ def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any
       l, u: (..., m) bounds. ±inf (or |bound| >= settings.inf_bound) is infinite; a row with
         both bounds infinite is free; l == u makes an equality row (ρ_eq = rho_eq_scale·ρ).
         The leading (batch) axes of all five broadcast against each other.
-      settings: QPSettings (hashable, static). `QPSettings()` is the cold-start default: 200
-        iterations, 5 ρ re-estimations, 6 polishing rounds; it meets the issue's float32
+      settings: QPSettings (hashable, static). `QPSettings()` is the cold-start default: 1200
+        iterations, 9 ρ re-estimations, 6 polishing rounds; it meets the issue's float32
         target (median ||x - x_osqp||_inf / max(1, ||x_osqp||_inf) <= 1e-3, p99 <= 1e-2) on the
         TSID-shaped QPs of tsid_like (tests/test_qp.py::test_tsid_cold_default_accuracy).
         `QPSettings.warm(k)` (the controller's setting: k iterations, no ρ update) is meant
