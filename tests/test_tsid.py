@@ -14,7 +14,7 @@ from mujoco import mjx
 from mjx_loco import robot
 from mjx_loco.control import trajectories as TR
 from mjx_loco.control import tsid as T
-from mjx_loco.qp import solve
+from mjx_loco.qp import controller_qps, solve
 
 CFG = T.TSIDConfig(contact_mode="hard")   # the paper's hard stance rows; test_soft_contact_mode covers "soft"
 STANCES = {"double": (1.0, 1.0), "left": (1.0, 0.0), "flight": (0.0, 0.0)}
@@ -38,28 +38,7 @@ class Setup:
 
     def random_state(self, seed):
         """A state near the crouch in floor contact; loops closed in position and velocity."""
-        m, info = self.m, self.info
-        rng = np.random.default_rng(seed)
-        d = mujoco.MjData(m)
-        d.qpos[:] = info.key(robot.KEY_CROUCH)
-        d.qpos[2] -= 0.002
-        d.qpos[np.array(info.leg_qpos_adr)] += rng.normal(size=12) * 0.05
-        d.qvel[:] = rng.normal(size=m.nv) * 0.3
-        if info.closed_chain:
-            for s in range(2):
-                ank = info.leg_qpos_adr[6 * s + 4]
-                c, r = info.chain_qpos_adr[2 * s:2 * s + 2]
-                d.qpos[c], d.qpos[r] = d.qpos[ank], -d.qpos[ank]
-            mujoco.mj_forward(m, d)
-            N = d.efc_J.reshape(d.nefc, m.nv)[:d.ne]
-            d.qvel[:] -= np.linalg.pinv(N) @ (N @ d.qvel)
-        mujoco.mj_forward(m, d)
-        feet = d.site_xpos[list(info.foot_sites)]
-        refs = T.TSIDRefs.standing(info, 0.92, heading=0.1).replace(
-            foot_pos=jnp.asarray(feet + np.array([0.05, 0.0, 0.04]), jnp.float32),
-            foot_vel=jnp.full((2, 3), 0.1), foot_acc=jnp.full((2, 3), -0.5),
-            base_vel=jnp.array([0.3, -0.1, 0.0]))
-        return d, refs
+        return controller_qps.random_state(self.m, self.info, seed)
 
 
 @pytest.fixture(scope="module", params=[False, True], ids=["open", "closed"])

@@ -9,7 +9,8 @@ QPs: `--pool` unique QPs, tiled to each batch size (the GPU work does not depend
 repeat; accuracy is measured on the unique pool). `--source`:
   controller  the TSID controller's own QPs, mjx_loco.qp.controller_qps.controller_batch
               (mjx_loco.control.tsid.build_qp at random states near the crouch, double / left /
-              right single support; open chain, contact_mode 'hard': n = 42, m = 70;
+              right single support; open chain, TSIDConfig() defaults: n = 42 and m = 58 with
+              the soft stance rows, m = 70 with contact_mode 'hard';
               --closed-chain for the closed-chain robot). The default when mujoco-mjx imports.
   tsid_like   the stand-in of mjx_loco.qp.tsid_like.generate (MuJoCo C quantities of a 12-joint
               biped; n = 30, m = 50, or m = 68 with --accel-box). The default without mujoco-mjx.
