@@ -639,7 +639,7 @@ def controller_qp_settings(iters: int = 50, **kw):
     halves the error against OSQP. The warm solve is dominated by its per-QP setup (scaling,
     factorisation, S = A K^-1 A^T), so the extra iterations cost less than their share suggests
     (BENCHMARKS.md). ρ stays at TSIDConfig.qp_rho = 0.01: ρ = 1e-3 looked better on the recorded
-    chain but gave residual spikes up to 7 at touchdowns, and falls, in closed loop."""
+    chain but gave residual spikes up to 7, and falls, in closed loop."""
     from mjx_loco.qp import QPSettings
     kw.setdefault("polish_rounds", 0)
     return QPSettings.warm(iters, **kw)
