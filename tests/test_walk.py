@@ -43,3 +43,23 @@ def test_flat_walk_qp_residuals_small(result):
     r = result["families"][W.FLAT]
     assert np.isfinite(r["qp_prim_res_mean"]) and r["qp_prim_res_mean"] < 5e-3, r
     assert r["qp_not_converged_frac"] < 0.3, r
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--contact-mode", "bogus"], "--contact-mode 'bogus'; allowed: hard, soft"),
+    (["--preset", "huge"], "unknown preset 'huge'"),
+    (["--families", "flat,lava"], "unknown family 'lava'"),
+])
+def test_walk_demo_cli_refuses_bad_input(tmp_path, capsys, argv, needle):
+    """Bad input: one line naming the value and what is allowed, exit code 2, no run dir written."""
+    run = tmp_path / "run"
+    rc = W.cli_main(W.main)(argv + ["--run", str(run)])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and err.count("\n") == 1, err
+    assert not run.exists()
+
+
+def test_walk_demo_cli_chain_flags_exclusive(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        W.main(["--closed-chain", "--open-chain", "--run", str(tmp_path / "run")])
+    assert e.value.code == 2
