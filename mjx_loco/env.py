@@ -144,6 +144,10 @@ class EnvConfig:
     tsid: tsid_lib.TSIDConfig = tsid_lib.TSIDConfig()
     qp: QPSettings = tsid_lib.controller_qp_settings()   # per-ms solve, warm-started from the previous ms
     qp_reset: QPSettings = tsid_lib.reset_qp_settings()  # the cold solve at reset (the first warm start)
+    # the solve of the first ms after each policy tick, where the new action moves the swing and
+    # velocity references (the largest closed-loop residuals sit there); None = `qp`. Opt-in:
+    # e.g. controller_qp_settings(150) costs (150 + 29 * 50) / (30 * 50) = 1.07x the QP work.
+    qp_tick: Optional[QPSettings] = None
 
     def validate(self) -> "EnvConfig":
         choice("terrain_obs", self.terrain_obs, TERRAIN_OBS)
@@ -365,8 +369,8 @@ class TSIDController:
         return {"qp/prim_res": z, "qp/dual_res": z, "qp/prim_res_max": z, "qp/dual_res_max": z,
                 "qp/viol_max": z, "qp/dyn_res_max": z, "qp/failed": z, "qp/not_converged": z}
 
-    def __call__(self, mx, d, refs, cstate):
-        tau, sol, out = self._solve(mx, d, refs, cstate, self.qp)
+    def __call__(self, mx, d, refs, cstate, settings=None):
+        tau, sol, out = self._solve(mx, d, refs, cstate, self.qp if settings is None else settings)
         return tau, sol, {"qp/prim_res": out.prim_res, "qp/dual_res": out.dual_res,
                           "qp/prim_res_max": out.prim_res, "qp/dual_res_max": out.dual_res,
                           "qp/viol_max": out.viol, "qp/dyn_res_max": out.dyn_res,
@@ -560,10 +564,10 @@ class LocoEnv:
         command = info["command"]
         base_vel_ref = jnp.concatenate([command + a[4:6], jnp.zeros(1)])   # heading frame = world (yaw 0)
 
-        def substep(carry, _):
+        def substep(carry, _, settings=None):
             d, g, cst, acc = carry
             refs = self._references(g, base_vel_ref)
-            d, (cst, cinfo) = tsid_lib.controlled_step(mx, d, lambda dd: self._control(mx, dd, refs, cst))
+            d, (cst, cinfo) = tsid_lib.controlled_step(mx, d, lambda dd: self._control(mx, dd, refs, cst, settings))
             forces = self._contacts.foot_forces(d)                    # (2, 3) world, N
             f_sw = forces[1 - g.stance]
             g, touched = self._advance_gait(d, g, forces)
@@ -576,8 +580,11 @@ class LocoEnv:
             return (d, g, cst, acc), None
 
         acc0 = {"swing_force_sq": jnp.zeros(()), "touchdowns": jnp.zeros(()), **self.controller.metrics0()}
-        (d, gait, cstate, acc), _ = lax.scan(substep, (d0, gait, info["ctrl"], acc0), None,
-                                             length=cfg.n_substeps)
+        carry, n_scan = (d0, gait, info["ctrl"], acc0), cfg.n_substeps
+        if cfg.qp_tick is not None and cfg.controller == "tsid":
+            carry, _ = substep(carry, None, cfg.qp_tick)
+            n_scan -= 1
+        (d, gait, cstate, acc), _ = lax.scan(substep, carry, None, length=n_scan)
         n = float(cfg.n_substeps)
 
         info["gait"], info["ctrl"] = gait, cstate
@@ -627,8 +634,9 @@ class LocoEnv:
         z = g.phase.stance_pos[2] + a[2]
         return g.replace(target=jnp.concatenate([xy, z[None]]), clearance=a[3])
 
-    def _control(self, mx, d, refs, cst):
-        tau, cst, cinfo = self.controller(mx, d, refs, cst)
+    def _control(self, mx, d, refs, cst, settings=None):
+        tau, cst, cinfo = (self.controller(mx, d, refs, cst) if settings is None
+                           else self.controller(mx, d, refs, cst, settings))
         return tau, (cst, cinfo)
 
     def _references(self, g: Gait, base_vel) -> Refs:

@@ -240,6 +240,7 @@ def _summary(cfg: WalkConfig, env_cfg: EnvConfig, planner_cfg: PlannerConfig, pa
     complete = bool(all(p[2] >= cfg.steps for p in parts)) and len(labels) == len(all_labels)
     out = {"config": config_to_dict(cfg), "planner": config_to_dict(planner_cfg),
            "env": {"controller": env_cfg.controller, "qp_iters": env_cfg.qp.iters,
+                   "qp_tick_iters": None if env_cfg.qp_tick is None else env_cfg.qp_tick.iters,
                    "n_substeps": env_cfg.n_substeps, "step_duration": env_cfg.step_duration,
                    "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode},
            "steps": cfg.steps, "complete": complete, "families": {}}
@@ -321,6 +322,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                        help="the closed-chain robot (toe rods closed by MJCF connect equalities)")
     chain.add_argument("--open-chain", dest="closed_chain", action="store_false",
                        help="the open-chain robot")
+    p.add_argument("--qp-tick-iters", type=int, default=None,
+                   help="ADMM iterations of the first ms after each policy tick (default: as every ms)")
     p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: hard (default) | soft")
     p.add_argument("--perceptive", action="store_true",
                    help="planner lands at the observed terrain height (raw height map), instead of blind")
@@ -340,6 +343,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         env_cfg = replace_config(env_cfg, {"qp": dataclasses.replace(env_cfg.qp, iters=args.qp_iters)})
     if args.closed_chain is not None:
         env_cfg = replace_config(env_cfg, {"closed_chain": args.closed_chain})
+    if args.qp_tick_iters is not None:
+        check(args.qp_tick_iters >= 0, f"--qp-tick-iters {args.qp_tick_iters} must be >= 0")
+        env_cfg = dataclasses.replace(env_cfg, qp_tick=dataclasses.replace(env_cfg.qp, iters=args.qp_tick_iters))
     if args.contact_mode is not None:
         check(args.contact_mode in ("hard", "soft"), f"unknown --contact-mode {args.contact_mode!r}; allowed: hard, soft")
         env_cfg = dataclasses.replace(env_cfg, tsid=dataclasses.replace(env_cfg.tsid, contact_mode=args.contact_mode))

@@ -223,3 +223,29 @@ def test_random_reset_draws_families_and_terrains():
     ground = np.asarray(jax.vmap(lambda hh, p: hmap.sample_points(hh, e.tcfg, p))(
         s.info["heights"], s.data.site_xpos[:, e.foot_sites, :2])).min(axis=1)
     assert np.all(z > ground - 0.05) and np.all(z < ground + 0.3)
+
+
+def test_qp_tick_settings_used_on_the_first_ms_only(env, batch):
+    """EnvConfig.qp_tick: the first ms after a policy tick solves with its settings. The same
+    settings as `qp` give the same step up to float rounding (so nothing else changes); more
+    iterations there lower the policy step's mean QP residual (metric qp/prim_res)."""
+    import dataclasses
+
+    from mjx_loco.control import tsid as tsid_lib
+
+    s0, a0 = batch["states"][1], batch["actions"][1]
+    flat = slice(len(FAMS), len(FAMS) + 1)
+    s0, a0 = jax.tree.map(lambda x: x[flat], s0), a0[flat]
+    out = {}
+    for name, tick in (("same", env.cfg.qp), ("more", tsid_lib.controller_qp_settings(300))):
+        e = LocoEnv(dataclasses.replace(env.cfg, qp_tick=tick))
+        out[name] = jax.jit(jax.vmap(e.step))(s0, a0)
+    ref = batch["step"](s0, a0)
+    res = {k: float(v.metrics["qp/prim_res"][0]) for k, v in out.items()}
+    r_ref = float(ref.metrics["qp/prim_res"][0])
+    # same settings: the same step up to float rounding (another compiled program)
+    np.testing.assert_allclose(np.asarray(out["same"].data.qpos), np.asarray(ref.data.qpos), atol=1e-5)
+    assert abs(res["same"] - r_ref) < 0.05 * r_ref
+    # more iterations on the first ms: finite, and the policy step's mean residual drops (seen: -40 %)
+    assert np.isfinite(np.asarray(out["more"].data.qpos)).all()
+    assert res["more"] < 0.8 * res["same"], res

@@ -641,6 +641,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="wall-clock budget incl. compiles; later groups are skipped (default 270; quick 600)")
     ap.add_argument("--compile-workers", type=int, default=None,
                     help="threads compiling ahead (default: 4 on GPU, 2 on CPU)")
+    ap.add_argument("--qp-tick-iters", type=int, default=None,
+                    help="ADMM iterations of the first ms after each policy tick (default: as every ms)")
     ap.add_argument("--qp-iters", type=int, default=None, help="warm ADMM iterations per physics step")
     ap.add_argument("--out", default="runs/bench-env")
     args = ap.parse_args(argv)
@@ -661,6 +663,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.qp_iters is not None:
         check(args.qp_iters >= 0, f"--qp-iters {args.qp_iters} must be >= 0")
         base = dataclasses.replace(base, qp=dataclasses.replace(base.qp, iters=args.qp_iters))
+    if args.qp_tick_iters is not None:
+        check(args.qp_tick_iters >= 0, f"--qp-tick-iters {args.qp_tick_iters} must be >= 0")
+        base = dataclasses.replace(base, qp_tick=dataclasses.replace(base.qp, iters=args.qp_tick_iters))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     closed = not args.no_closed and (bd > 0)
