@@ -145,7 +145,7 @@ class EnvConfig:
     qp: QPSettings = tsid_lib.controller_qp_settings()   # per-ms solve, warm-started from the previous ms
     qp_reset: QPSettings = tsid_lib.reset_qp_settings()  # the cold solve at reset (the first warm start)
     # the solve of the first ms after each policy tick, where the new action moves the swing and
-    # velocity references (the largest closed-loop residuals sit there); None = `qp`. Opt-in:
+    # velocity references (most of the largest closed-loop residuals sat there); None = `qp`. Opt-in:
     # e.g. controller_qp_settings(150) costs (150 + 29 * 50) / (30 * 50) = 1.07x the QP work.
     qp_tick: Optional[QPSettings] = None
 
