@@ -324,7 +324,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                        help="the open-chain robot")
     p.add_argument("--qp-tick-iters", type=int, default=None,
                    help="ADMM iterations of the first ms after each policy tick (default: as every ms)")
-    p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: hard (default) | soft")
+    p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: soft (default, TSIDConfig) | hard")
     p.add_argument("--perceptive", action="store_true",
                    help="planner lands at the observed terrain height (raw height map), instead of blind")
     args = p.parse_args(argv)
