@@ -59,6 +59,7 @@ from mjx_loco import _compat
 from mjx_loco.common import check, cli_main, config_to_dict, write_json
 from mjx_loco.env import EnvConfig, LocoEnv, PDController
 from mjx_loco.planner import HeuristicPlanner
+from mjx_loco.qp import admm
 
 ALL_VARIANTS = ("bare", "pd_env", "assembly", "qp", "full", "bare_closed", "full_closed")
 BREAKDOWN = ("bare", "pd_env", "assembly", "qp", "full")
@@ -229,7 +230,8 @@ def model_counts(env: LocoEnv) -> dict:
     if tm is not None:
         qp = env.cfg.qp
         out.update({"qp_n": int(tm.n_x), "qp_m": int(tm.rows(env.cfg.tsid)), "qp_iters": int(qp.iters),
-                    "qp_ruiz_iters": int(qp.scaling)})
+                    "qp_ruiz_iters": int(qp.scaling), "qp_backend": qp.backend,
+                    "qp_backend_used": "pallas" if admm._use_fused(qp, jnp.float32) else "xla"})
     return out
 
 
@@ -644,6 +646,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--qp-tick-iters", type=int, default=None,
                     help="ADMM iterations of the first ms after each policy tick (default: as every ms)")
     ap.add_argument("--qp-iters", type=int, default=None, help="warm ADMM iterations per physics step")
+    ap.add_argument("--qp-backend", default=None, choices=("xla", "pallas", "auto"),
+                    help="QPSettings.backend of the per-ms solve (default: the controller's, auto = the fused "
+                         "Pallas kernel on a GPU)")
     ap.add_argument("--out", default="runs/bench-env")
     args = ap.parse_args(argv)
     q = args.quick
@@ -663,6 +668,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.qp_iters is not None:
         check(args.qp_iters >= 0, f"--qp-iters {args.qp_iters} must be >= 0")
         base = dataclasses.replace(base, qp=dataclasses.replace(base.qp, iters=args.qp_iters))
+    if args.qp_backend is not None:
+        base = dataclasses.replace(base, qp=dataclasses.replace(base.qp, backend=args.qp_backend))
     if args.qp_tick_iters is not None:
         check(args.qp_tick_iters >= 0, f"--qp-tick-iters {args.qp_tick_iters} must be >= 0")
         base = dataclasses.replace(base, qp_tick=dataclasses.replace(base.qp, iters=args.qp_tick_iters))

@@ -26,6 +26,10 @@ QPs/s (median of `--reps` timed calls after block_until_ready; the first call, w
 compiles, is reported apart), median / p99 of ||x - x_osqp||_inf / max(1, ||x_osqp||_inf)
 against OSQP at eps 1e-9, the number of non-finite entries and the flag counts.
 OSQP (C, one CPU core, default eps 1e-3, cold) is timed on `--osqp-n` QPs of the same pool.
+The "warm" rows run the XLA program (QPSettings.backend='xla'); with --warm-backends
+xla,pallas (the default on a GPU) "fused-wK" rows run the same settings as one fused Pallas
+kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps), which is what
+the controller runs on a GPU (its backend is 'auto').
 
 The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
 few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the
@@ -82,8 +86,23 @@ def _parse(argv):
     p.add_argument("--matvec", default=None, choices=("einsum", "reduce"),
                    help="QPSettings.matvec for both settings (speed only; default: the settings' own)")
     p.add_argument("--unroll", type=int, default=None, help="QPSettings.unroll for both settings (speed only)")
+    p.add_argument("--warm-backends", default=None,
+                   help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
+                        "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
+    p.add_argument("--pallas-warps", default="4",
+                   help="comma-separated Triton warps per program for the pallas rows (default 4)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
+    if a.warm_backends is not None:
+        a.warm_backends = [s.strip() for s in a.warm_backends.split(",") if s.strip()]
+        check(a.warm_backends and all(b in ("xla", "pallas") for b in a.warm_backends),
+              f"--warm-backends {a.warm_backends}: allowed: comma-separated xla, pallas")
+    try:
+        a.pallas_warps = [int(s) for s in a.pallas_warps.split(",") if s.strip()]
+    except ValueError:
+        raise UsageError(f"--pallas-warps {a.pallas_warps!r}: need comma-separated integers (1, 2, 4, 8, 16)") from None
+    check(a.pallas_warps and all(w in (1, 2, 4, 8, 16) for w in a.pallas_warps),
+          f"--pallas-warps {a.pallas_warps}: allowed: 1, 2, 4, 8, 16")
     if a.batches is None:
         a.batches = "8" if a.quick else "4096,8192,16384"
     try:
@@ -173,6 +192,30 @@ def floor_model(n: int, m: int, iters: int, prox_every: int) -> dict:
                 note="per QP, iteration loop only (S read once per iteration); setup not counted")
 
 
+def fused_floor(n: int, m: int, iters: int, scaling: int, prox_every: int) -> dict:
+    """Operations and bytes per QP of the fused kernel (mjx_loco.qp.fused), on its padded tiles.
+
+    A count of the kernel as written, not of the minimum: every tile operation touches the whole
+    N x N / M x N / M x M tile (masks, not slices). 'ops' counts one per element per elementwise
+    op, two per multiply-add; bytes are the QP read once and the solution written once."""
+    from mjx_loco.qp.fused import padded_sizes
+
+    N, M = padded_sizes(n, m)
+    pm = N * N + M * N                        # elements of P and A
+    ops = (8 * pm                             # sanitise, symmetrise (twice: start and residuals)
+           + scaling * 8 * pm                 # Ruiz: |.|, two maxes, two scalings, cost scale
+           + 2 * N * M * N + 2 * pm           # K0 = P + A^T diag(rho) A, Gershgorin bound
+           + n * 6 * N * N                    # Cholesky: column extract (2), outer update (2), L update (2)
+           + n * 6 * N * N                    # L^-1 row by row: row extract (2), matvec (2), row write (2)
+           + 2 * N * N * M + 2 * M * N * M    # Bt = L^-1 A^T, S = Bt^T Bt
+           + iters * (2 * M * M + 10 * M)     # ADMM iterations
+           + ((iters - 1) // prox_every if prox_every > 0 and iters > 0 else 0) * (4 * N * M + 4 * N * N)
+           + 6 * N * M + 2 * N * N)           # x, residuals, certificate
+    nbytes = 4 * (n * n + m * n + n + 2 * m + n + 2 * m + 1) + 4 * (n + 2 * m + 16)
+    return dict(N=N, M=M, ops=ops, bytes=nbytes,
+                note="per QP, whole warm solve in one kernel (padded tiles; see bench.qp.fused_floor)")
+
+
 def _bandwidth(device_name: str, override_gbps):
     if override_gbps is not None:
         return override_gbps * 1e9, "--bandwidth"
@@ -229,10 +272,16 @@ def _main(argv: Sequence[str] | None = None) -> None:
     bw, bw_src = _bandwidth(dev_name, a.bandwidth)
     cold_s = QPSettings()
     warm_s, warm_src = controller_settings(a.warm_iters)
+    import dataclasses
+
+    warm_s = dataclasses.replace(warm_s, backend="xla")   # the "warm" rows: the XLA program
+    if a.warm_backends is None:
+        a.warm_backends = ["xla", "pallas"] if jax.default_backend() == "gpu" else ["xla"]
+    # extra warm rows: the same settings as one fused kernel per QP (mjx_loco.qp.fused)
+    fused_s = {f"fused-w{w}": dataclasses.replace(warm_s, backend="pallas", pallas_warps=w)
+               for w in a.pallas_warps} if "pallas" in a.warm_backends else {}
     speed = {k: v for k, v in (("matvec", a.matvec), ("unroll", a.unroll)) if v is not None}
     if speed:
-        import dataclasses
-
         cold_s = dataclasses.replace(cold_s, **speed).validate()
         warm_s = dataclasses.replace(warm_s, **speed).validate()
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -240,7 +289,8 @@ def _main(argv: Sequence[str] | None = None) -> None:
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),
                   args=vars(a), bandwidth_bytes_per_s=bw, bandwidth_source=bw_src,
                   cold_settings=_settings_dict(cold_s), warm_settings=_settings_dict(warm_s),
-                  warm_settings_source=warm_src, results=[])
+                  warm_settings_source=warm_src, warm_backends=a.warm_backends,
+                  fused_settings={k: _settings_dict(v) for k, v in fused_s.items()}, results=[])
     print(f"device {dev_name} ({dev.platform}), jax {jax.__version__}, bandwidth "
           f"{'?' if bw is None else f'{bw / 1e12:.2f} TB/s'} [{bw_src}]", flush=True)
 
@@ -281,14 +331,19 @@ def _main(argv: Sequence[str] | None = None) -> None:
     ok_ref = r_ref.solved
     result["floor_cold"] = floor_model(n, m, cold_s.iters, cold_s.prox_every)
     result["floor_warm"] = floor_model(n, m, warm_s.iters, warm_s.prox_every)
+    result["floor_fused"] = fused_floor(n, m, warm_s.iters, warm_s.scaling, warm_s.prox_every)
 
     def cold_fn(P, q, A, l, u):
         return solve(P, q, A, l, u, cold_s)
 
-    def warm_fn(P, q, A, l, u, wx, wz, wy, wrho):
-        from mjx_loco.qp import QPWarmStart
+    def warm_with(settings):
+        def fn(P, q, A, l, u, wx, wz, wy, wrho):
+            from mjx_loco.qp import QPWarmStart
 
-        return solve(P, q, A, l, u, warm_s, warm=QPWarmStart(x=wx, z=wz, y=wy, rho=wrho))
+            return solve(P, q, A, l, u, settings, warm=QPWarmStart(x=wx, z=wz, y=wy, rho=wrho))
+        return fn
+
+    warm_fn = warm_with(warm_s)
 
     # solve() is jitted inside (cached per shape and settings): no outer jit, so the tests' compiles are reused
     cold_j, warm_j = cold_fn, warm_fn
@@ -311,23 +366,32 @@ def _main(argv: Sequence[str] | None = None) -> None:
             prev_sol = jax.block_until_ready(cold_j(*old))
             wrho = prev_sol.rho if warm_rho is None else jnp.full_like(prev_sol.rho, warm_rho)
             wargs = cur + (prev_sol.x, prev_sol.z, prev_sol.y, wrho)
-            wsol, wfirst, wmed, wts = _time_solve(warm_j, wargs, a.reps)
-            row["warm"] = dict(first_call_s=wfirst, median_s=wmed, times_s=wts, qps_per_s=B / wmed,
-                               **_stats(np.asarray(wsol.x)[keep], r_ref.x[keep], np.asarray(wsol.flags)[keep]))
-            row["warm"]["nonfinite"] = int((~np.isfinite(np.asarray(wsol.x))).sum())
-            # the warm start alone (no iterations would give this error): how much the 25 iterations add
-            row["warm"]["start_err_median"] = _stats(np.asarray(prev_sol.x)[keep], r_ref.x[keep],
-                                                     np.zeros(len(keep), np.int32))["err_median"]
-            for key, fl in (("cold", result["floor_cold"]), ("warm", result["floor_warm"])):
+            variants = ([("warm", warm_j)] if "xla" in a.warm_backends else []) + \
+                [(k, warm_with(v)) for k, v in fused_s.items()]
+            for key, fn in variants:
+                wsol, wfirst, wmed, wts = _time_solve(fn, wargs, a.reps)
+                row[key] = dict(first_call_s=wfirst, median_s=wmed, times_s=wts, qps_per_s=B / wmed,
+                                **_stats(np.asarray(wsol.x)[keep], r_ref.x[keep], np.asarray(wsol.flags)[keep]))
+                row[key]["nonfinite"] = int((~np.isfinite(np.asarray(wsol.x))).sum())
+                # the warm start alone (no iterations would give this error): how much the iterations add
+                row[key]["start_err_median"] = _stats(np.asarray(prev_sol.x)[keep], r_ref.x[keep],
+                                                      np.zeros(len(keep), np.int32))["err_median"]
+            for key, _ in [("cold", None)] + variants:
+                fl = result["floor_cold"] if key == "cold" else result["floor_warm"]
                 r = row[key]
                 r["loop_bytes_per_s"] = r["qps_per_s"] * fl["loop_bytes"]
                 r["loop_flops_per_s"] = r["qps_per_s"] * fl["loop_flops"]
                 r["frac_of_bandwidth"] = None if bw is None else r["loop_bytes_per_s"] / bw
                 r["bound_qps_per_s"] = None if bw is None else bw / fl["loop_bytes"]
+                if key.startswith("fused"):
+                    ff = result["floor_fused"]
+                    r["fused_ops_per_s"] = r["qps_per_s"] * ff["ops"]
+                    r["fused_bytes_per_s"] = r["qps_per_s"] * ff["bytes"]
             result["results"].append(row)
             write_json(out / "qp_bench.json", result)
             print(f"batch {B}: cold {row['cold']['qps_per_s']:.3g} QPs/s (first call {first:.1f} s), "
-                  f"warm {row['warm']['qps_per_s']:.3g} QPs/s (first call {wfirst:.1f} s)", flush=True)
+                  + ", ".join(f"{k} {row[k]['qps_per_s']:.3g} QPs/s (first call {row[k]['first_call_s']:.1f} s)"
+                              for k, _ in variants), flush=True)
 
     _table(result, out)
 
@@ -353,13 +417,22 @@ def _table(result: dict, out: Path) -> None:
     print("| batch | setting | QPs/s | first call s | err median | err p99 | non-finite | not conv. | "
           "loop GB/s | of bandwidth |")
     print("|---|---|---|---|---|---|---|---|---|---|")
+    ff = result.get("floor_fused")
+    if ff and result.get("fused_settings"):
+        print(f"fused kernel floor: {ff['ops'] / 1e6:.2f} M ops and {ff['bytes'] / 1e3:.1f} kB per QP "
+              f"(tiles {ff['N']}x{ff['M']})")
     for r in result["results"]:
-        for key in ("cold", "warm"):
+        for key in [k for k in r if k == "cold" or k == "warm" or k.startswith("fused")]:
             c = r[key]
             frac = "?" if c["frac_of_bandwidth"] is None else f"{100 * c['frac_of_bandwidth']:.0f}%"
             print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c['first_call_s']:.1f} | "
                   f"{c['err_median']:.1e} | {c['err_p99']:.1e} | {c['nonfinite']} | "
                   f"{c['flag_counts']['not_converged']} | {c['loop_bytes_per_s'] / 1e9:.0f} | {frac} |")
+    for r in result["results"]:
+        for key in [k for k in r if k.startswith("fused")]:
+            c = r[key]
+            print(f"{key} @ {r['batch']}: {c['fused_ops_per_s'] / 1e12:.2f} Tops/s and "
+                  f"{c['fused_bytes_per_s'] / 1e9:.0f} GB/s by the fused kernel's count")
     print(f"\nwrote {out / 'qp_bench.json'}")
 
 

@@ -120,6 +120,11 @@ class QPSettings:
     prox_every: int = 25             # refresh the proximal centre every k iterations (0 = only at ρ updates)
     unroll: int = 1                  # lax.fori_loop unroll factor (speed only)
     matvec: str = "einsum"           # "einsum" (batched dot) or "reduce" (multiply + sum); speed only
+    # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
+    # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
+    # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
+    backend: str = "xla"
+    pallas_warps: int = 4            # Triton warps per program of the fused kernel (speed only)
 
     @staticmethod
     def warm(iters: int = 25, **kw) -> "QPSettings":
@@ -130,6 +135,7 @@ class QPSettings:
         """
         kw.setdefault("rho_updates", ())
         kw.setdefault("polish_rounds", 0)
+        kw.setdefault("backend", "auto")
         return QPSettings(iters=iters, **kw)
 
     def validate(self) -> "QPSettings":
@@ -160,6 +166,15 @@ class QPSettings:
             bad(f"QPSettings.prox_every={self.prox_every!r}; must be an int >= 0")
         if not (isinstance(self.unroll, int) and self.unroll >= 1):
             bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
+        if self.backend not in ("xla", "pallas", "auto"):
+            bad(f"QPSettings.backend={self.backend!r}; allowed: xla, pallas, auto")
+        if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
+            bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
+        if self.backend == "pallas":
+            from mjx_loco.qp.fused import unsupported_reason
+            why = unsupported_reason(self, jnp.float32)
+            if why is not None:
+                bad(f"QPSettings.backend='pallas' cannot run {why}; use backend='xla' or 'auto'")
         return self
 
 
@@ -601,6 +616,48 @@ def _rho_estimate(F, P, q, A, z, y, rho_vec, rho):
     return jnp.where(jnp.isfinite(new), new, rho)
 
 
+def _use_fused(settings, dtype) -> bool:
+    from mjx_loco.qp.fused import unsupported_reason
+    if settings.backend == "xla":
+        return False
+    why = unsupported_reason(settings, dtype)
+    if settings.backend == "pallas":
+        if why is not None:
+            raise UsageError(f"QPSettings.backend='pallas' cannot run {why}; use backend='xla' or 'auto'")
+        return True
+    return why is None and jax.default_backend() == "gpu"     # auto
+
+
+def _solve_fused_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
+    """The fused-kernel path (qp/fused.py) on flat batches; same inputs and outputs as _solve_flat."""
+    from mjx_loco.qp import fused
+    B, n = q.shape
+    m = l.shape[-1]
+    dtype = q.dtype
+    zeros = lambda k: jnp.zeros((B, k), dtype)   # noqa: E731
+    wx = zeros(n) if wx is None else wx
+    if wz is None:
+        wz, wy = zeros(m), zeros(m)
+    rho = jnp.full((B,), settings.rho, dtype)
+    if wrho is not None:
+        rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
+        rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
+    x, z, y, st = fused.fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, _max_cond(settings, dtype))
+    col = lambda k: st[:, k]                     # noqa: E731
+    on = lambda k: col(k) > 0.5                  # noqa: E731
+    prim, dual = col(fused.ST_PRIM), col(fused.ST_DUAL)
+    flags = (jnp.where(on(fused.ST_FIN_IN), 0, FLAG_NONFINITE_INPUT)
+             | jnp.where(on(fused.ST_INVERTED), FLAG_BOUNDS_INVERTED, 0)
+             | jnp.where(on(fused.ST_FBAD), FLAG_FACTOR_FAILED, 0)
+             | jnp.where(on(fused.ST_PINF), FLAG_PRIMAL_INFEASIBLE, 0)
+             | jnp.where(on(fused.ST_FIN_OUT), 0, FLAG_NONFINITE_OUTPUT))
+    conv = (prim <= col(fused.ST_EPS_P)) & (dual <= col(fused.ST_EPS_D))
+    flags = (flags | jnp.where(conv, 0, FLAG_NOT_CONVERGED)).astype(jnp.int32)
+    ok = (flags & FLAGS_FAILED) == 0
+    return QPSolution(x=x, z=z, y=y, prim_res=prim, dual_res=dual, rho=col(fused.ST_RHO), flags=flags, ok=ok,
+                      converged=ok & conv, iters=jnp.full((B,), settings.iters, jnp.int32))
+
+
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, settings):
     batch = jnp.broadcast_shapes(P.shape[:-2], q.shape[:-1], A.shape[:-2], l.shape[:-1], u.shape[:-1])
@@ -619,7 +676,8 @@ def _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, settings):
         wz, wy = flat(wz, (m,)), flat(wy, (m,))
     if wrho is not None:
         wrho = flat(wrho, ())
-    sol = _solve_flat(*args, wx, wz, wy, wrho, settings)
+    impl = _solve_fused_flat if _use_fused(settings, args[1].dtype) else _solve_flat
+    sol = impl(*args, wx, wz, wy, wrho, settings)
     return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), sol)
 
 

@@ -1,0 +1,347 @@
+"""The warm-start solve as ONE fused GPU kernel (Pallas, Triton backend): one program per QP.
+
+Why: `admm._solve_flat` is a chain of XLA ops (Ruiz scaling, K = P + σI + Aᵀ diag(ρ) A,
+batched Cholesky, a triangular solve, S = A K⁻¹ Aᵀ, then one launch chain per ADMM
+iteration). At the controller's size (n = 42, m = 58..70) every stage writes its (B, m, m)
+or (B, n, n) intermediates to HBM and reads them back, and the 50-iteration loop streams S
+from HBM once per iteration: 50 × 13-20 kB per QP. That bounds an XLA loop at ~3M QPs/s on
+an H100 before any setup (BENCHMARKS.md, the floor). Here a program loads its QP once
+(P, A, q, l, u: ~17 kB), does every stage in registers, and writes x, z, y and a few
+scalars: ~1 kB. What is left is arithmetic (~1-3 MFLOP per QP, padded to powers of 2).
+
+Scope: only the warm setting (`QPSettings.warm(k)`: no ρ re-estimation, no polishing), in
+float32; the cold default (ρ updates, active-set polishing with an (n+m)² LU) stays on XLA.
+The algorithm is `admm._solve_flat`'s, step for step (same sanitising, Ruiz + cost scaling,
+conditioning guard, lagged proximal centre every `prox_every` iterations, OSQP residuals and
+primal-infeasibility test); only the order of floating-point sums differs. The dense
+factorisation is a right-looking Cholesky and an explicit L⁻¹, both unrolled over the true n
+(the padded columns are diagonal).
+
+Padding: Triton tensors must have power-of-2 sizes, so QPs are zero-padded to N = 2^⌈log2 n⌉
+columns and M = 2^⌈log2 m⌉ rows (≥ 16). Padded rows are free (±inf bounds), padded columns
+have zero cost and no constraint; they change neither the solution nor the iterates of the
+real entries. (The cost scaling averages over the true n, as the unpadded solver does.)
+
+On a CPU (tests, CI) the same kernel runs through Pallas' interpreter (slow, exact).
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+HIGHEST = jax.lax.Precision.HIGHEST
+
+# Layout of the per-QP statistics row written by the kernel (width _NSTAT).
+_NSTAT = 16
+ST_PRIM, ST_DUAL, ST_EPS_P, ST_EPS_D, ST_FBAD, ST_PINF, ST_FIN_OUT, ST_FIN_IN, ST_INVERTED, ST_RHO = range(10)
+
+
+def _pow2(k: int) -> int:
+    return max(16, 1 << (int(k) - 1).bit_length())
+
+
+def padded_sizes(n: int, m: int) -> tuple[int, int]:
+    """(N, M): the kernel's power-of-2 tile sizes for a QP with n variables and m rows."""
+    return _pow2(n), _pow2(m)
+
+
+def unsupported_reason(settings, dtype) -> str | None:
+    """Why `settings` cannot run on the fused kernel (None if they can)."""
+    if settings.rho_updates:
+        return f"rho_updates={settings.rho_updates!r} (the fused kernel runs the warm setting: rho_updates=())"
+    if settings.polish_rounds:
+        return f"polish_rounds={settings.polish_rounds!r} (the fused kernel runs the warm setting: polish_rounds=0)"
+    if jnp.dtype(dtype) != jnp.float32:
+        return f"dtype {jnp.dtype(dtype).name} (the fused kernel is float32 only)"
+    return None
+
+
+def _fin(a):
+    # |a| < inf is False for NaN and ±inf (avoids boolean reductions, which Triton lacks)
+    return jnp.abs(a) < jnp.inf
+
+
+def _allf(b):
+    """all(b) for a 1-D or 2-D bool tile, as a float max/min reduction (Triton has no reduce_and)."""
+    f = jnp.where(b, 1.0, 0.0)
+    while f.ndim > 1:
+        f = jnp.min(f, axis=-1)
+    return jnp.min(f) > 0.5
+
+
+def _anyf(b):
+    f = jnp.where(b, 1.0, 0.0)
+    while f.ndim > 1:
+        f = jnp.max(f, axis=-1)
+    return jnp.max(f) > 0.5
+
+
+def _amax(v):
+    return jnp.max(jnp.abs(v))
+
+
+def _limit(v, lo, hi):
+    # OSQP limit_scaling: tiny norms -> 1 (leave the row/column alone), huge ones capped
+    return jnp.where(v < lo, 1.0, jnp.minimum(v, hi))
+
+
+def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
+            x_ref, z_ref, y_ref, st_ref, *, n, m, cfg):
+    from mjx_loco.qp import admm as _a   # constants only (no cycle at import time)
+
+    N = q_ref.shape[-1]
+    M = l_ref.shape[-1]
+    big = jnp.float32(cfg.inf_bound)
+    iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
+    rN = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    cN = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
+
+    def mv(Mat, v):          # Mat @ v  (contract the last axis)
+        return jnp.sum(Mat * v[None, :], axis=1)
+
+    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
+        return jnp.sum(Mat * v[:, None], axis=0)
+
+    def load_pa():
+        P = P_ref[...]
+        A = A_ref[...]
+        P = jnp.where(_fin(P), P, 0.0)
+        P = 0.5 * (P + P.T)
+        A = jnp.where(_fin(A), A, 0.0)
+        return P, A
+
+    # --- sanitise inputs (admm._solve_flat) ----------------------------------------------
+    P_in, A_in = P_ref[...], A_ref[...]
+    q, l, u = q_ref[...], l_ref[...], u_ref[...]
+    fin_in = (_allf(_fin(P_in)) & _allf(_fin(A_in)) & _allf(_fin(q))
+              & _allf(l == l) & _allf(u == u))
+    P, A = load_pa()
+    q = jnp.where(_fin(q), q, 0.0)
+    l = jnp.where(l == l, l, -big)
+    u = jnp.where(u == u, u, big)
+    inverted = _anyf(l > u)
+    lo_inf = l <= -big
+    hi_inf = u >= big
+    l = jnp.minimum(jnp.maximum(l, -big), big)
+    u = jnp.minimum(jnp.maximum(u, -big), big)
+
+    # --- modified Ruiz equilibration + cost scaling (admm._ruiz) --------------------------
+    lo_s, hi_s = _a.MIN_SCALING, _a.MAX_SCALING
+
+    def ruiz(_, c):
+        P, q, A, D, E, cs = c
+        dcol = jnp.maximum(jnp.max(jnp.abs(P), axis=0), jnp.max(jnp.abs(A), axis=0))
+        erow = jnp.max(jnp.abs(A), axis=1)
+        Dt = 1.0 / jnp.sqrt(_limit(dcol, lo_s, hi_s))
+        Et = 1.0 / jnp.sqrt(_limit(erow, lo_s, hi_s))
+        P = P * Dt[:, None] * Dt[None, :]
+        A = A * Et[:, None] * Dt[None, :]
+        q = q * Dt
+        # mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
+        pmean = jnp.sum(jnp.max(jnp.abs(P), axis=0)) / n
+        ct = jnp.maximum(_limit(pmean, lo_s, hi_s), _limit(_amax(q), lo_s, hi_s))
+        ct = 1.0 / _limit(ct, lo_s, hi_s)
+        return P * ct, q * ct, A, D * Dt, E * Et, cs * ct
+
+    one = jnp.float32(1.0)
+    init = (P, q, A, jnp.ones((N,), jnp.float32), jnp.ones((M,), jnp.float32), one)
+    Ps, qs, As, D, E, cs = jax.lax.fori_loop(0, cfg.scaling, ruiz, init) if cfg.scaling else init
+    ls = jnp.where(lo_inf, -big, jnp.minimum(jnp.maximum(E * l, -big), big))
+    us = jnp.where(hi_inf, big, jnp.minimum(jnp.maximum(E * u, -big), big))
+    is_free = lo_inf & hi_inf
+    is_eq = (us - ls < _a.RHO_TOL) & ~is_free
+
+    # --- initial iterate (warm start; zeros for a cold one) --------------------------------
+    wz, wy, wx = wz_ref[...], wy_ref[...], wx_ref[...]
+    z = jnp.where(_fin(wz), wz, 0.0) * E
+    y = jnp.where(_fin(wy), wy, 0.0) * cs / E
+    z = jnp.minimum(jnp.maximum(z, ls), us)
+    xc = jnp.where(_fin(wx), wx, 0.0) / D
+    rho = jnp.max(rho_ref[...])          # the wrapper broadcasts the per-QP ρ over the row
+    rho_vec = jnp.where(is_free, jnp.float32(cfg.rho_min), jnp.where(is_eq, cfg.rho_eq_scale * rho, rho))
+
+    # --- factor: K = P + σI + Aᵀ diag(ρ) A, L = chol(K), X = L⁻¹ (admm._factor) -----------
+    K0 = Ps + jnp.dot((As * rho_vec[:, None]).T, As, precision=HIGHEST)
+    kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=1))
+    sig = jnp.maximum(jnp.float32(cfg.sigma), kmax / cfg.max_cond)
+    sig = jnp.where(_fin(sig), sig, jnp.float32(cfg.sigma))
+    eyeN = jnp.where(rN == cN, 1.0, 0.0)
+    K = K0 + sig * eyeN
+    pad_diag = jnp.where((rN == cN) & (rN >= n), 1.0, 0.0)   # padded columns: K = σ there
+
+    def chol(j, c):          # right-looking Cholesky, column j
+        Kw, L = c
+        colj = jnp.sum(jnp.where(cN == j, Kw, 0.0), axis=1)
+        d = jnp.sum(jnp.where(iN == j, colj, 0.0))
+        lj = jnp.where(iN >= j, colj / jnp.sqrt(d), 0.0)
+        return Kw - lj[:, None] * lj[None, :], L + jnp.where(cN == j, lj[:, None], 0.0)
+
+    _, L = jax.lax.fori_loop(0, n, chol, (K, pad_diag * jnp.sqrt(sig)))
+    bad = ~_allf(_fin(L))
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.sum(K * eyeN, axis=1)), sig))
+    dK = jnp.where(_fin(dK), dK, 1.0)
+    L = jnp.where(bad, eyeN * dK[None, :], L)
+
+    def tri_inv(i, X):       # forward substitution on I: row i of X = L⁻¹
+        Li = jnp.sum(jnp.where(rN == i, L, 0.0), axis=0)
+        dii = jnp.sum(jnp.where(iN == i, Li, 0.0))
+        v = mtv(X, jnp.where(iN < i, Li, 0.0))
+        row = (jnp.where(iN == i, 1.0, 0.0) - v) / dii
+        return jnp.where(rN == i, row[None, :], X)
+
+    X = jax.lax.fori_loop(0, n, tri_inv, pad_diag / jnp.sqrt(sig))
+    Bt = jnp.dot(X, As.T, precision=HIGHEST)           # (N, M)  L⁻¹ Aᵀ
+    S = jnp.dot(Bt.T, Bt, precision=HIGHEST)           # (M, M)  A K⁻¹ Aᵀ
+
+    def set_q(xc):
+        b = mv(X, qs - sig * xc)                       # L⁻¹ q_eff
+        return b, -mtv(Bt, b)                          # c = -A K⁻¹ q_eff
+
+    def x_from_w(w, b):                                # x̃ = L⁻ᵀ (L⁻¹Aᵀ w - b)
+        return mtv(X, mv(Bt, w) - b)
+
+    # --- ADMM (admm._admm_loop), segments separated by proximal-centre refreshes ----------
+    alpha = cfg.alpha
+    inv_rho = 1.0 / rho_vec
+
+    def it(_, c):
+        z, y, _yp, b, cvec = c
+        zt = mv(S, rho_vec * z - y) + cvec
+        v = alpha * zt + (1.0 - alpha) * z
+        zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
+        return zn, y + rho_vec * (v - zn), y, b, cvec
+
+    b, cvec = set_q(xc)
+    carry = (z, y, y, b, cvec)
+    seg = cfg.prox_every if cfg.prox_every > 0 else max(cfg.iters, 1)
+    first = min(seg, cfg.iters)
+    n_full, rest = divmod(cfg.iters - first, seg)
+    if first:
+        carry = jax.lax.fori_loop(0, first, it, carry)
+
+    def refresh(c):
+        z, y, yp, b, _ = c
+        b, cvec = set_q(x_from_w(rho_vec * z - y, b))
+        return z, y, yp, b, cvec
+
+    if n_full:
+        carry = jax.lax.fori_loop(0, n_full, lambda _, c: jax.lax.fori_loop(0, seg, it, refresh(c)), carry)
+    if rest:
+        carry = jax.lax.fori_loop(0, rest, it, refresh(carry))
+    z, y, y_prev, b, _ = carry
+    xs = x_from_w(rho_vec * z - y, b)
+
+    # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) --------
+    P0, A0 = load_pa()                                 # unscaled (sanitised) data
+    q0 = jnp.where(_fin(q_ref[...]), q_ref[...], 0.0)
+    dy = y - y_prev
+    ndy = _amax(dy)
+    dyn = dy / jnp.maximum(ndy, _a.DIVISION_TOL)
+    atdy = _amax(mtv(A0, E * dyn))                     # = |D⁻¹ Āᵀ dy| unscaled by columns
+    inf = jnp.float32(jnp.inf)
+    sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, inf, 0.0), us * jnp.maximum(dyn, 0.0))
+                  + jnp.where(lo_inf, jnp.where(dyn < 0, inf, 0.0), ls * jnp.minimum(dyn, 0.0)))
+    pinf = (ndy > 1e-6) & (atdy < cfg.eps_prim_inf) & (sup < -cfg.eps_prim_inf)
+
+    # --- unscale, make finite, residuals on the unscaled data -----------------------------
+    x = D * xs
+    zu = z / E
+    yu = E * y / cs
+    fin_out = _allf(_fin(x)) & _allf(_fin(zu)) & _allf(_fin(yu))
+    x = jnp.minimum(jnp.maximum(jnp.where(_fin(x), x, 0.0), -big), big)
+    zu = jnp.minimum(jnp.maximum(jnp.where(_fin(zu), zu, 0.0), l), u)
+    yu = jnp.minimum(jnp.maximum(jnp.where(_fin(yu), yu, 0.0), -big), big)
+    Ax = mv(A0, x)
+    Px = mv(P0, x)
+    Aty = mtv(A0, yu)
+    prim = _amax(Ax - zu)
+    dual = _amax(Px + q0 + Aty)
+    prim = jnp.where(_fin(prim), prim, big)
+    dual = jnp.where(_fin(dual), dual, big)
+    eps_p = cfg.eps_abs + cfg.eps_rel * jnp.maximum(_amax(Ax), _amax(zu))
+    eps_d = cfg.eps_abs + cfg.eps_rel * jnp.maximum(jnp.maximum(_amax(Px), _amax(Aty)), _amax(q0))
+
+    x_ref[...] = x
+    z_ref[...] = zu
+    y_ref[...] = yu
+    iS = jax.lax.broadcasted_iota(jnp.int32, (_NSTAT,), 0)
+    vals = ((ST_PRIM, prim), (ST_DUAL, dual), (ST_EPS_P, eps_p), (ST_EPS_D, eps_d),
+            (ST_FBAD, jnp.where(bad, 1.0, 0.0)), (ST_PINF, jnp.where(pinf, 1.0, 0.0)),
+            (ST_FIN_OUT, jnp.where(fin_out, 1.0, 0.0)), (ST_FIN_IN, jnp.where(fin_in, 1.0, 0.0)),
+            (ST_INVERTED, jnp.where(inverted, 1.0, 0.0)), (ST_RHO, rho))
+    st = jnp.zeros((_NSTAT,), jnp.float32)
+    for k, v in vals:
+        st = jnp.where(iS == k, v, st)
+    st_ref[...] = st
+
+
+class _KernelCfg:
+    """The static numbers the kernel needs (hashable, so one compile per settings)."""
+    __slots__ = ("iters", "sigma", "max_cond", "alpha", "rho_eq_scale", "rho_min", "scaling",
+                 "eps_abs", "eps_rel", "eps_prim_inf", "inf_bound", "prox_every")
+
+    def __init__(self, settings, max_cond):
+        for k in self.__slots__:
+            setattr(self, k, getattr(settings, k) if k != "max_cond" else float(max_cond))
+
+    def _key(self):
+        return tuple(getattr(self, k) for k in self.__slots__)
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, _KernelCfg) and self._key() == other._key()
+
+
+@functools.lru_cache(maxsize=None)
+def _has_gpu_backend() -> bool:
+    return jax.default_backend() == "gpu"
+
+
+def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=None):
+    """Run the fused kernel on flat float32 batches: P (B,n,n), q (B,n), A (B,m,n), l/u (B,m),
+    warm wx (B,n), wz/wy (B,m) (zeros = cold), rho (B,).
+
+    Returns x (B,n), z (B,m), y (B,m) (unscaled, finite) and a (B, 16) statistics array
+    (columns ST_*). `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere.
+    """
+    from jax.experimental import pallas as pl
+
+    Bn, n = q.shape
+    m = l.shape[-1]
+    N, M = padded_sizes(n, m)
+    big = jnp.float32(settings.inf_bound)
+    f32 = jnp.float32
+
+    def pad(a, shape, value=0.0):
+        widths = [(0, 0)] + [(0, s - d) for s, d in zip(shape, a.shape[1:])]
+        return jnp.pad(a.astype(f32), widths, constant_values=value) if any(w for _, w in widths) else a.astype(f32)
+
+    args = (pad(P, (N, N)), pad(q, (N,)), pad(A, (M, N)), pad(l, (M,), -big), pad(u, (M,), big),
+            pad(wx, (N,)), pad(wz, (M,)), pad(wy, (M,)),
+            jnp.broadcast_to(rho.astype(f32)[:, None], (Bn, _NSTAT)))
+    if interpret is None:
+        interpret = not _has_gpu_backend()
+    vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))            # noqa: E731
+    mat = lambda r, c: pl.BlockSpec((None, r, c), lambda i: (i, 0, 0))   # noqa: E731
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+        kw["compiler_params"] = plt.CompilerParams(num_warps=settings.pallas_warps, num_stages=1)
+    kernel = functools.partial(_kernel, n=n, m=m, cfg=_KernelCfg(settings, max_cond))
+    x, z, y, st = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, N), f32), jax.ShapeDtypeStruct((Bn, M), f32),
+                   jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
+        grid=(Bn,),
+        in_specs=[mat(N, N), vec(N), mat(M, N), vec(M), vec(M), vec(N), vec(M), vec(M), vec(_NSTAT)],
+        out_specs=(vec(N), vec(M), vec(M), vec(_NSTAT)),
+        interpret=interpret,
+        name="mjx_loco_qp_warm",
+        **kw,
+    )(*args)
+    return x[:, :n], z[:, :m], y[:, :m], st

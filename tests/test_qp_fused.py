@@ -1,0 +1,157 @@
+"""The fused warm-start kernel (mjx_loco.qp.fused, QPSettings.backend='pallas') against the XLA solver.
+
+On the CPU the kernel runs through Pallas' interpreter: the same program, so these tests check
+its arithmetic (padding, Ruiz scaling, the in-register Cholesky and L⁻¹, the proximal segments,
+residuals and flags). The compiled GPU kernel is checked by `python -m mjx_loco.bench.qp
+--backends xla,pallas`, which reports both backends' errors against OSQP side by side.
+
+Float32 rounding differs between the two programs (different summation orders, ε·cond(K) with
+cond up to 1e6), so equality is checked against a float64 run of the XLA solver with the same
+settings: the kernel must be as close to it as the float32 XLA solver is.
+"""
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from mjx_loco.common import UsageError
+from mjx_loco.qp import (FLAG_BOUNDS_INVERTED, FLAG_NONFINITE_INPUT, FLAG_PRIMAL_INFEASIBLE, FLAGS_FAILED,
+                         QPSettings, QPWarmStart, solve)
+from mjx_loco.qp import fused
+
+ITERS = 30
+PAL = QPSettings.warm(ITERS, backend="pallas", prox_every=10)
+XLA = QPSettings.warm(ITERS, backend="xla", prox_every=10)
+
+
+def _random_qps(rng, B, n, m):
+    """Random feasible QPs with equality, one-sided and free rows (n, m not powers of 2)."""
+    L = rng.normal(size=(B, n, n))
+    P = L @ np.swapaxes(L, 1, 2) / n + 1e-2 * np.eye(n)
+    q = rng.normal(size=(B, n)) * 3
+    A = rng.normal(size=(B, m, n))
+    x0 = rng.normal(size=(B, n))
+    ax = np.einsum("bij,bj->bi", A, x0)
+    l = ax - rng.uniform(0.1, 1.0, (B, m))
+    u = ax + rng.uniform(0.1, 1.0, (B, m))
+    k = m // 6
+    l[:, :k] = u[:, :k] = ax[:, :k]            # equalities
+    l[:, k:2 * k] = -np.inf                    # one-sided
+    u[:, 2 * k:3 * k] = np.inf
+    l[:, 3 * k:3 * k + 2], u[:, 3 * k:3 * k + 2] = -np.inf, np.inf   # free rows
+    return P, q, A, l, u
+
+
+def _f32(arrs):
+    return tuple(np.asarray(a, np.float32) for a in arrs)
+
+
+def _err_vs_f64(arrs, warm=None):
+    """Errors of the pallas and xla float32 solves against the xla float64 solve (same settings)."""
+    with jax.enable_x64(True):
+        r64 = solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, backend="xla", prox_every=10,
+                                                                               max_cond=1e6), warm=warm)
+        x64 = np.asarray(r64.x)
+    p = solve(*_f32(arrs), PAL, warm=warm)
+    x = solve(*_f32(arrs), XLA, warm=warm)
+    scale = np.maximum(1.0, np.abs(x64).max(-1))
+    e_p = np.abs(np.asarray(p.x) - x64).max(-1) / scale
+    e_x = np.abs(np.asarray(x.x) - x64).max(-1) / scale
+    return e_p, e_x, p, x
+
+
+@pytest.mark.parametrize("n,m", [(20, 30), (33, 70)])
+def test_fused_matches_xla_on_random_qps(n, m):
+    arrs = _random_qps(np.random.default_rng(n), 6, n, m)
+    e_p, e_x, p, x = _err_vs_f64(arrs)
+    # the kernel is a float32 rendering of the same iteration: as close to float64 as XLA's float32
+    assert np.median(e_p) <= 2 * np.median(e_x) + 1e-6, (e_p, e_x)
+    assert e_p.max() <= 3 * e_x.max() + 1e-5, (e_p, e_x)
+    assert np.asarray(p.x).shape == (6, n) and np.asarray(p.y).shape == (6, m)
+    # same residuals and flags (within rounding), same rho passed through
+    np.testing.assert_allclose(np.asarray(p.prim_res), np.asarray(x.prim_res), rtol=0.05, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(p.flags) & FLAGS_FAILED, np.asarray(x.flags) & FLAGS_FAILED)
+    np.testing.assert_allclose(np.asarray(p.rho), np.asarray(x.rho))
+    z = np.asarray(p.z)
+    assert (z >= arrs[3] - 1e-6).all() and (z <= arrs[4] + 1e-6).all()
+
+
+def test_fused_matches_xla_on_controller_qps_warm():
+    """The TSID controller's own QPs, warm-started from a perturbed solution (one closed-loop ms)."""
+    from mjx_loco.qp import controller_qps
+    b = controller_qps.controller_batch(8, seed=5)
+    arrs = b.arrays
+    sol = solve(*_f32(arrs), QPSettings.warm(200, backend="xla"))
+    warm = QPWarmStart(x=np.asarray(sol.x), z=np.asarray(sol.z), y=np.asarray(sol.y), rho=np.asarray(sol.rho))
+    rng = np.random.default_rng(1)
+    q = arrs[1] * (1 + 0.01 * rng.normal(size=arrs[1].shape))
+    arrs = (arrs[0], q) + tuple(arrs[2:])
+    e_p, e_x, p, x = _err_vs_f64(arrs, warm=warm)
+    assert np.median(e_p) <= 2 * np.median(e_x) + 1e-6, (e_p, e_x)
+    assert e_p.max() <= 3 * e_x.max() + 1e-5, (e_p, e_x)
+
+
+def test_fused_warm_start_from_solution_stays():
+    """Started at (a float64 solution of) the QP itself, the kernel stays there."""
+    arrs = _random_qps(np.random.default_rng(7), 4, 20, 30)
+    with jax.enable_x64(True):
+        r = solve(*(np.asarray(a, np.float64) for a in arrs))
+    warm = QPWarmStart(x=np.asarray(r.x), z=np.asarray(r.z), y=np.asarray(r.y))
+    p = solve(*_f32(arrs), PAL, warm=warm)
+    scale = np.maximum(1.0, np.abs(np.asarray(r.x)).max(-1))
+    err = np.abs(np.asarray(p.x) - np.asarray(r.x)).max(-1) / scale
+    assert err.max() < 1e-4, err
+    cold = solve(*_f32(arrs), PAL)
+    err_cold = np.abs(np.asarray(cold.x) - np.asarray(r.x)).max(-1) / scale
+    assert err_cold.min() > 10 * err.max()     # the warm start is what made it accurate
+
+
+def test_fused_bad_inputs_finite_and_flagged():
+    arrs = [a.copy() for a in _f32(_random_qps(np.random.default_rng(3), 6, 20, 30))]
+    P, q, A, l, u = arrs
+    P[1, 2, 2] = np.nan                      # NaN cost
+    A[2, 5, 3] = np.inf                      # inf constraint entry
+    l[3, 7] = np.nan                         # NaN bound: made free
+    l[4, 20], u[4, 20] = 1.0, -1.0           # inverted bounds
+    A[5] = 0.0                               # x0 >= 1 and x0 <= 0: primal infeasible
+    A[5, 0, 0] = A[5, 1, 0] = 1.0
+    l[5], u[5] = -np.inf, np.inf
+    l[5, 0], u[5, 1] = 1.0, 0.0
+    p = solve(P, q, A, l, u, QPSettings.warm(200, backend="pallas"))
+    x = solve(P, q, A, l, u, QPSettings.warm(200, backend="xla"))
+    for f in (p.x, p.y, p.z, p.prim_res, p.dual_res, p.rho):
+        assert np.isfinite(np.asarray(f)).all()
+    flags = np.asarray(p.flags)
+    assert all(flags[i] & FLAG_NONFINITE_INPUT for i in (1, 2, 3))
+    assert flags[4] & FLAG_BOUNDS_INVERTED
+    assert flags[5] & FLAG_PRIMAL_INFEASIBLE
+    assert not (flags[0] & FLAGS_FAILED)
+    np.testing.assert_array_equal(flags & FLAGS_FAILED, np.asarray(x.flags) & FLAGS_FAILED)
+
+
+def test_fused_under_vmap_equals_batched():
+    """The env calls the solver per env inside jax.vmap: Pallas' batching rule must give the same."""
+    arrs = _f32(_random_qps(np.random.default_rng(4), 3, 20, 30))
+    batched = solve(*arrs, PAL)
+    one = jax.vmap(lambda *a: solve(*a, PAL).x)(*arrs)
+    np.testing.assert_allclose(np.asarray(one), np.asarray(batched.x), rtol=1e-5, atol=1e-6)
+
+
+def test_backend_selection_and_errors():
+    assert fused.padded_sizes(42, 58) == (64, 64) and fused.padded_sizes(50, 66) == (64, 128)
+    assert fused.padded_sizes(3, 5) == (16, 16)
+    with pytest.raises(UsageError, match="backend='pallas' cannot run rho_updates"):
+        QPSettings(backend="pallas").validate()
+    with pytest.raises(UsageError, match="backend='cuda'; allowed: xla, pallas, auto"):
+        QPSettings.warm(backend="cuda").validate()
+    with pytest.raises(UsageError, match="pallas_warps=3"):
+        QPSettings.warm(pallas_warps=3).validate()
+    # 'auto' off the GPU is the XLA program, bit for bit
+    arrs = _f32(_random_qps(np.random.default_rng(5), 2, 20, 30))
+    if jax.default_backend() != "gpu":
+        a = solve(*arrs, QPSettings.warm(ITERS, backend="auto", prox_every=10))
+        np.testing.assert_array_equal(np.asarray(a.x), np.asarray(solve(*arrs, XLA).x))
+    with jax.enable_x64(True):      # float64 cannot take the kernel: a clear error, not a silent cast
+        with pytest.raises(UsageError, match="float32 only"):
+            solve(*(np.asarray(a, np.float64) for a in arrs), PAL)
