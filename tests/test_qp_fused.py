@@ -155,3 +155,22 @@ def test_backend_selection_and_errors():
     with jax.enable_x64(True):      # float64 cannot take the kernel: a clear error, not a silent cast
         with pytest.raises(UsageError, match="float32 only"):
             solve(*(np.asarray(a, np.float64) for a in arrs), PAL)
+
+
+@pytest.mark.parametrize("n,m", [(42, 58), (50, 66)])
+def test_fused_kernel_lowers_to_triton(n, m):
+    """Lower the compiled (non-interpreted) kernel for CUDA on this host: this runs Pallas' Triton
+    lowering rules, which the interpreter does not (a constant negated inside the kernel once
+    passed every interpreter test and failed on the GPU). The open- and closed-chain TSID sizes,
+    under jax.vmap as the env calls it."""
+    st = QPSettings.warm(50, backend="pallas")
+
+    def one(P, q, A, l, u, wx, wz, wy, rho):
+        return fused.fused_call(P[None], q[None], A[None], l[None], u[None], wx[None], wz[None], wy[None],
+                                rho[None], st, 1e6, interpret=False)
+
+    B = 3
+    shapes = [(B, n, n), (B, n), (B, m, n), (B, m), (B, m), (B, n), (B, m), (B, m), (B,)]
+    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text

@@ -93,7 +93,8 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
 
     N = q_ref.shape[-1]
     M = l_ref.shape[-1]
-    big = jnp.float32(cfg.inf_bound)
+    # constants as Python floats: Pallas-Triton lowers unary ops (neg, sqrt) only on traced values
+    big = float(cfg.inf_bound)
     iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
     iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
     rN = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
@@ -146,8 +147,9 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
         ct = 1.0 / _limit(ct, lo_s, hi_s)
         return P * ct, q * ct, A, D * Dt, E * Et, cs * ct
 
-    one = jnp.float32(1.0)
-    init = (P, q, A, jnp.ones((N,), jnp.float32), jnp.ones((M,), jnp.float32), one)
+    ones_N = (iN >= 0).astype(jnp.float32)       # traced ones (loop carries must be IR values)
+    ones_M = (iM >= 0).astype(jnp.float32)
+    init = (P, q, A, ones_N, ones_M, jnp.max(ones_N))
     Ps, qs, As, D, E, cs = jax.lax.fori_loop(0, cfg.scaling, ruiz, init) if cfg.scaling else init
     ls = jnp.where(lo_inf, -big, jnp.minimum(jnp.maximum(E * l, -big), big))
     us = jnp.where(hi_inf, big, jnp.minimum(jnp.maximum(E * u, -big), big))
@@ -161,13 +163,13 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     z = jnp.minimum(jnp.maximum(z, ls), us)
     xc = jnp.where(_fin(wx), wx, 0.0) / D
     rho = jnp.max(rho_ref[...])          # the wrapper broadcasts the per-QP ρ over the row
-    rho_vec = jnp.where(is_free, jnp.float32(cfg.rho_min), jnp.where(is_eq, cfg.rho_eq_scale * rho, rho))
+    rho_vec = jnp.where(is_free, float(cfg.rho_min), jnp.where(is_eq, cfg.rho_eq_scale * rho, rho))
 
     # --- factor: K = P + σI + Aᵀ diag(ρ) A, L = chol(K), X = L⁻¹ (admm._factor) -----------
     K0 = Ps + jnp.dot((As * rho_vec[:, None]).T, As, precision=HIGHEST)
     kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=1))
-    sig = jnp.maximum(jnp.float32(cfg.sigma), kmax / cfg.max_cond)
-    sig = jnp.where(_fin(sig), sig, jnp.float32(cfg.sigma))
+    sig = jnp.maximum(kmax / cfg.max_cond, float(cfg.sigma))
+    sig = jnp.where(_fin(sig), sig, float(cfg.sigma))
     eyeN = jnp.where(rN == cN, 1.0, 0.0)
     K = K0 + sig * eyeN
     pad_diag = jnp.where((rN == cN) & (rN >= n), 1.0, 0.0)   # padded columns: K = σ there
@@ -241,7 +243,7 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     ndy = _amax(dy)
     dyn = dy / jnp.maximum(ndy, _a.DIVISION_TOL)
     atdy = _amax(mtv(A0, E * dyn))                     # = |D⁻¹ Āᵀ dy| unscaled by columns
-    inf = jnp.float32(jnp.inf)
+    inf = float("inf")
     sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, inf, 0.0), us * jnp.maximum(dyn, 0.0))
                   + jnp.where(lo_inf, jnp.where(dyn < 0, inf, 0.0), ls * jnp.minimum(dyn, 0.0)))
     pinf = (ndy > 1e-6) & (atdy < cfg.eps_prim_inf) & (sup < -cfg.eps_prim_inf)
@@ -272,7 +274,7 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
             (ST_FBAD, jnp.where(bad, 1.0, 0.0)), (ST_PINF, jnp.where(pinf, 1.0, 0.0)),
             (ST_FIN_OUT, jnp.where(fin_out, 1.0, 0.0)), (ST_FIN_IN, jnp.where(fin_in, 1.0, 0.0)),
             (ST_INVERTED, jnp.where(inverted, 1.0, 0.0)), (ST_RHO, rho))
-    st = jnp.zeros((_NSTAT,), jnp.float32)
+    st = jnp.where(iS < 0, 1.0, 0.0)                 # traced zeros
     for k, v in vals:
         st = jnp.where(iS == k, v, st)
     st_ref[...] = st
