@@ -7,13 +7,16 @@ source experiments/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem --format=csv
 what=${1:-all}
 if [[ $what == qp || $what == all ]]; then
-  if python3 -c "import pytest" 2>/dev/null; then
+  if [[ ${TESTS:-0} == 1 ]]; then
     timeout 240 python3 -m pytest -x -q -p no:cacheprovider tests/test_qp_fused.py 2>&1 | tail -15
-  else
-    echo "pytest not on the device: skipping tests/test_qp_fused.py"
   fi
-  timeout 300 python3 -m mjx_loco.bench.qp --out $OUT/bench-qp --pallas-warps 4,8 2>&1 | tail -28
+  # the accuracy columns (vs OSQP at 1e-9) of the fused rows are the GPU kernel's correctness check
+  timeout 180 python3 -m mjx_loco.bench.qp --out $OUT/bench-qp --pallas-warps 4,8 --reps 3 2>&1 | tail -24
 fi
 if [[ $what == env || $what == all ]]; then
-  timeout 330 python3 -m mjx_loco.bench.env --out $OUT/bench-env --budget-s 280 2>&1 | tail -40
+  QPB=""
+  if [[ $what == all ]] && ! grep -q '"fused-w4"' $OUT/bench-qp/qp_bench.json 2>/dev/null; then
+    echo "fused kernel rows missing: env bench on the XLA solver"; QPB="--qp-backend xla"
+  fi
+  timeout ${ENV_TIMEOUT:-280} python3 -m mjx_loco.bench.env $QPB --out $OUT/bench-env --budget-s ${ENV_BUDGET:-230} 2>&1 | tail -34
 fi

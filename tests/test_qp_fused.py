@@ -158,11 +158,24 @@ def test_backend_selection_and_errors():
 
 
 @pytest.mark.parametrize("n,m", [(42, 58), (50, 66)])
-def test_fused_kernel_lowers_to_triton(n, m):
-    """Lower the compiled (non-interpreted) kernel for CUDA on this host: this runs Pallas' Triton
-    lowering rules, which the interpreter does not (a constant negated inside the kernel once
-    passed every interpreter test and failed on the GPU). The open- and closed-chain TSID sizes,
-    under jax.vmap as the env calls it."""
+def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
+    """Lower the compiled (non-interpreted) kernel for CUDA on this host and verify the Triton
+    module (MLIR's verifier): this runs Pallas' Triton lowering rules, which the interpreter does
+    not. Both traps this catches were first seen on an H200 (jax 0.11.2): a negated constant
+    (lowering error) and a select between two constants typed as i1 (the GPU's Triton parser
+    rejected the module); the interpreter tests passed with both. The open- and closed-chain
+    TSID sizes, under jax.vmap as the env calls it."""
+    from jax._src.pallas.triton import lowering as triton_lowering
+
+    orig = triton_lowering.lower_jaxpr_to_triton_module
+    verified = []
+
+    def lower_and_verify(*a, **k):
+        res = orig(*a, **k)
+        verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
+        return res
+
+    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
     st = QPSettings.warm(50, backend="pallas")
 
     def one(P, q, A, l, u, wx, wz, wy, rho):
@@ -174,3 +187,4 @@ def test_fused_kernel_lowers_to_triton(n, m):
     args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
     text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text
+    assert verified == [True]

@@ -367,9 +367,18 @@ def _main(argv: Sequence[str] | None = None) -> None:
             wrho = prev_sol.rho if warm_rho is None else jnp.full_like(prev_sol.rho, warm_rho)
             wargs = cur + (prev_sol.x, prev_sol.z, prev_sol.y, wrho)
             variants = ([("warm", warm_j)] if "xla" in a.warm_backends else []) + \
-                [(k, warm_with(v)) for k, v in fused_s.items()]
-            for key, fn in variants:
-                wsol, wfirst, wmed, wts = _time_solve(fn, wargs, a.reps)
+                [(k, warm_with(v)) for k, v in fused_s.items() if k not in result.get("failed", {})]
+            for key, fn in list(variants):
+                try:
+                    wsol, wfirst, wmed, wts = _time_solve(fn, wargs, a.reps)
+                except Exception as e:   # a kernel that fails to compile must not cost the other rows
+                    if not key.startswith("fused"):
+                        raise
+                    msg = f"{type(e).__name__}: {str(e)[:400]}"
+                    print(f"batch {B}: {key} failed: {msg}", flush=True)
+                    result.setdefault("failed", {})[key] = msg
+                    variants.remove((key, fn))
+                    continue
                 row[key] = dict(first_call_s=wfirst, median_s=wmed, times_s=wts, qps_per_s=B / wmed,
                                 **_stats(np.asarray(wsol.x)[keep], r_ref.x[keep], np.asarray(wsol.flags)[keep]))
                 row[key]["nonfinite"] = int((~np.isfinite(np.asarray(wsol.x))).sum())

@@ -123,6 +123,8 @@ class QPSettings:
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
+    # The default stays "xla" everywhere (the controller's too) until the kernel has compiled
+    # and been timed on a GPU: so far it is verified only up to its Triton module (see fused.py).
     backend: str = "xla"
     pallas_warps: int = 4            # Triton warps per program of the fused kernel (speed only)
 
@@ -135,7 +137,6 @@ class QPSettings:
         """
         kw.setdefault("rho_updates", ())
         kw.setdefault("polish_rounds", 0)
-        kw.setdefault("backend", "auto")
         return QPSettings(iters=iters, **kw)
 
     def validate(self) -> "QPSettings":

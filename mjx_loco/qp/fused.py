@@ -23,6 +23,14 @@ have zero cost and no constraint; they change neither the solution nor the itera
 real entries. (The cost scaling averages over the true n, as the unpadded solver does.)
 
 On a CPU (tests, CI) the same kernel runs through Pallas' interpreter (slow, exact).
+
+Status (session 4): correct in the interpreter against a float64 XLA solve, and its Triton
+module lowers and verifies on the CPU host for the open- and closed-chain sizes
+(tests/test_qp_fused.py). It has NOT yet compiled or run on a GPU: the two device calls that
+reached a GPU found the two lowering traps noted in `_kernel` (both fixed, the second only
+verified by MLIR on the CPU), and the session's device time ran out. So nothing selects it by
+default (`QPSettings.backend` is "xla"); `python -m mjx_loco.bench.qp` on a GPU times it next to
+the XLA program (rows "fused-wK") and `experiments/fused_quick.py` is a one-minute check.
 """
 from __future__ import annotations
 
@@ -65,14 +73,14 @@ def _fin(a):
 
 def _allf(b):
     """all(b) for a 1-D or 2-D bool tile, as a float max/min reduction (Triton has no reduce_and)."""
-    f = jnp.where(b, 1.0, 0.0)
+    f = b.astype(jnp.float32)
     while f.ndim > 1:
         f = jnp.min(f, axis=-1)
     return jnp.min(f) > 0.5
 
 
 def _anyf(b):
-    f = jnp.where(b, 1.0, 0.0)
+    f = b.astype(jnp.float32)
     while f.ndim > 1:
         f = jnp.max(f, axis=-1)
     return jnp.max(f) > 0.5
@@ -93,7 +101,9 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
 
     N = q_ref.shape[-1]
     M = l_ref.shape[-1]
-    # constants as Python floats: Pallas-Triton lowers unary ops (neg, sqrt) only on traced values
+    # Pallas-Triton lowering traps (jax 0.11.2, seen on an H200): a unary op (neg) on a constant
+    # fails, and a select whose two cases are both constants gets the predicate's i1 type. So
+    # constants are Python floats, never negated or selected between: bool -> float by astype.
     big = float(cfg.inf_bound)
     iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
     iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
@@ -170,9 +180,9 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=1))
     sig = jnp.maximum(kmax / cfg.max_cond, float(cfg.sigma))
     sig = jnp.where(_fin(sig), sig, float(cfg.sigma))
-    eyeN = jnp.where(rN == cN, 1.0, 0.0)
+    eyeN = (rN == cN).astype(jnp.float32)
     K = K0 + sig * eyeN
-    pad_diag = jnp.where((rN == cN) & (rN >= n), 1.0, 0.0)   # padded columns: K = σ there
+    pad_diag = ((rN == cN) & (rN >= n)).astype(jnp.float32)   # padded columns: K = σ there
 
     def chol(j, c):          # right-looking Cholesky, column j
         Kw, L = c
@@ -191,7 +201,7 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
         Li = jnp.sum(jnp.where(rN == i, L, 0.0), axis=0)
         dii = jnp.sum(jnp.where(iN == i, Li, 0.0))
         v = mtv(X, jnp.where(iN < i, Li, 0.0))
-        row = (jnp.where(iN == i, 1.0, 0.0) - v) / dii
+        row = ((iN == i).astype(jnp.float32) - v) / dii
         return jnp.where(rN == i, row[None, :], X)
 
     X = jax.lax.fori_loop(0, n, tri_inv, pad_diag / jnp.sqrt(sig))
@@ -244,8 +254,9 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     dyn = dy / jnp.maximum(ndy, _a.DIVISION_TOL)
     atdy = _amax(mtv(A0, E * dyn))                     # = |D⁻¹ Āᵀ dy| unscaled by columns
     inf = float("inf")
-    sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, inf, 0.0), us * jnp.maximum(dyn, 0.0))
-                  + jnp.where(lo_inf, jnp.where(dyn < 0, inf, 0.0), ls * jnp.minimum(dyn, 0.0)))
+    zeros_M = ones_M - ones_M
+    sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, inf, zeros_M), us * jnp.maximum(dyn, 0.0))
+                  + jnp.where(lo_inf, jnp.where(dyn < 0, inf, zeros_M), ls * jnp.minimum(dyn, 0.0)))
     pinf = (ndy > 1e-6) & (atdy < cfg.eps_prim_inf) & (sup < -cfg.eps_prim_inf)
 
     # --- unscale, make finite, residuals on the unscaled data -----------------------------
@@ -271,10 +282,10 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     y_ref[...] = yu
     iS = jax.lax.broadcasted_iota(jnp.int32, (_NSTAT,), 0)
     vals = ((ST_PRIM, prim), (ST_DUAL, dual), (ST_EPS_P, eps_p), (ST_EPS_D, eps_d),
-            (ST_FBAD, jnp.where(bad, 1.0, 0.0)), (ST_PINF, jnp.where(pinf, 1.0, 0.0)),
-            (ST_FIN_OUT, jnp.where(fin_out, 1.0, 0.0)), (ST_FIN_IN, jnp.where(fin_in, 1.0, 0.0)),
-            (ST_INVERTED, jnp.where(inverted, 1.0, 0.0)), (ST_RHO, rho))
-    st = jnp.where(iS < 0, 1.0, 0.0)                 # traced zeros
+            (ST_FBAD, bad.astype(jnp.float32)), (ST_PINF, pinf.astype(jnp.float32)),
+            (ST_FIN_OUT, fin_out.astype(jnp.float32)), (ST_FIN_IN, fin_in.astype(jnp.float32)),
+            (ST_INVERTED, inverted.astype(jnp.float32)), (ST_RHO, rho))
+    st = (iS < 0).astype(jnp.float32)                # traced zeros
     for k, v in vals:
         st = jnp.where(iS == k, v, st)
     st_ref[...] = st
