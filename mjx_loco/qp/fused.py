@@ -34,6 +34,7 @@ the XLA program (rows "fused-wK") and `experiments/fused_quick.py` is a one-minu
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -291,25 +292,6 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     st_ref[...] = st
 
 
-class _KernelCfg:
-    """The static numbers the kernel needs (hashable, so one compile per settings)."""
-    __slots__ = ("iters", "sigma", "max_cond", "alpha", "rho_eq_scale", "rho_min", "scaling",
-                 "eps_abs", "eps_rel", "eps_prim_inf", "inf_bound", "prox_every")
-
-    def __init__(self, settings, max_cond):
-        for k in self.__slots__:
-            setattr(self, k, getattr(settings, k) if k != "max_cond" else float(max_cond))
-
-    def _key(self):
-        return tuple(getattr(self, k) for k in self.__slots__)
-
-    def __hash__(self):
-        return hash(self._key())
-
-    def __eq__(self, other):
-        return isinstance(other, _KernelCfg) and self._key() == other._key()
-
-
 @functools.lru_cache(maxsize=None)
 def _has_gpu_backend() -> bool:
     return jax.default_backend() == "gpu"
@@ -345,7 +327,8 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
     if not interpret:
         from jax.experimental.pallas import triton as plt
         kw["compiler_params"] = plt.CompilerParams(num_warps=settings.pallas_warps, num_stages=1)
-    kernel = functools.partial(_kernel, n=n, m=m, cfg=_KernelCfg(settings, max_cond))
+    # the kernel reads its static numbers off the (frozen) settings, with the resolved cond cap
+    kernel = functools.partial(_kernel, n=n, m=m, cfg=dataclasses.replace(settings, max_cond=float(max_cond)))
     x, z, y, st = pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((Bn, N), f32), jax.ShapeDtypeStruct((Bn, M), f32),
