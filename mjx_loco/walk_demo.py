@@ -239,7 +239,7 @@ def _summary(cfg: WalkConfig, env_cfg: EnvConfig, planner_cfg: PlannerConfig, pa
     all_labels = np.concatenate([b[0] for b in _batches(cfg)])
     complete = bool(all(p[2] >= cfg.steps for p in parts)) and len(labels) == len(all_labels)
     out = {"config": config_to_dict(cfg), "planner": config_to_dict(planner_cfg),
-           "env": {"controller": env_cfg.controller, "qp_iters": env_cfg.qp.iters,
+           "env": {"controller": env_cfg.controller, "qp_iters": env_cfg.qp.iters, "qp_backend": env_cfg.qp.backend,
                    "qp_tick_iters": None if env_cfg.qp_tick is None else env_cfg.qp_tick.iters,
                    "n_substeps": env_cfg.n_substeps, "step_duration": env_cfg.step_duration,
                    "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode},
@@ -324,6 +324,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                        help="the open-chain robot")
     p.add_argument("--qp-tick-iters", type=int, default=None,
                    help="ADMM iterations of the first ms after each policy tick (default: as every ms)")
+    p.add_argument("--qp-backend", default=None,
+                   help="QP solver of the 1 kHz loop: xla (default) | pallas (the fused kernel, qp/fused.py) | auto")
     p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: soft (default, TSIDConfig) | hard")
     p.add_argument("--perceptive", action="store_true",
                    help="planner lands at the observed terrain height (raw height map), instead of blind")
@@ -343,6 +345,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         env_cfg = replace_config(env_cfg, {"qp": dataclasses.replace(env_cfg.qp, iters=args.qp_iters)})
     if args.closed_chain is not None:
         env_cfg = replace_config(env_cfg, {"closed_chain": args.closed_chain})
+    if args.qp_backend is not None:   # before qp_tick, which copies env_cfg.qp
+        check(args.qp_backend in ("xla", "pallas", "auto"),
+              f"unknown --qp-backend {args.qp_backend!r}; allowed: xla, pallas, auto")
+        env_cfg = dataclasses.replace(env_cfg, qp=dataclasses.replace(env_cfg.qp, backend=args.qp_backend))
     if args.qp_tick_iters is not None:
         check(args.qp_tick_iters >= 0, f"--qp-tick-iters {args.qp_tick_iters} must be >= 0")
         env_cfg = dataclasses.replace(env_cfg, qp_tick=dataclasses.replace(env_cfg.qp, iters=args.qp_tick_iters))

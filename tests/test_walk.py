@@ -47,6 +47,7 @@ def test_flat_walk_qp_residuals_small(result):
 
 @pytest.mark.parametrize("argv, needle", [
     (["--contact-mode", "bogus"], "--contact-mode 'bogus'; allowed: hard, soft"),
+    (["--qp-backend", "cuda"], "--qp-backend 'cuda'; allowed: xla, pallas, auto"),
     (["--preset", "huge"], "unknown preset 'huge'"),
     (["--families", "flat,lava"], "unknown family 'lava'"),
 ])
