@@ -7,7 +7,6 @@ solution; prints QPs/s of both backends (median of 5 timed calls) and their diff
 float64 XLA solve (first 256 QPs). A smoke check for the device, not the benchmark (bench.qp).
 """
 import argparse
-import dataclasses
 import time
 
 import numpy as np

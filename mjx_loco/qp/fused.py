@@ -91,11 +91,6 @@ def _amax(v):
     return jnp.max(jnp.abs(v))
 
 
-def _limit(v, lo, hi):
-    # OSQP limit_scaling: tiny norms -> 1 (leave the row/column alone), huge ones capped
-    return jnp.where(v < lo, 1.0, jnp.minimum(v, hi))
-
-
 def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
             x_ref, z_ref, y_ref, st_ref, *, n, m, cfg):
     from mjx_loco.qp import admm as _a   # constants only (no cycle at import time)
@@ -141,21 +136,21 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     u = jnp.minimum(jnp.maximum(u, -big), big)
 
     # --- modified Ruiz equilibration + cost scaling (admm._ruiz) --------------------------
-    lo_s, hi_s = _a.MIN_SCALING, _a.MAX_SCALING
+    _limit = _a._limit      # OSQP limit_scaling, the XLA solver's own (one traced operand per select)
 
     def ruiz(_, c):
         P, q, A, D, E, cs = c
         dcol = jnp.maximum(jnp.max(jnp.abs(P), axis=0), jnp.max(jnp.abs(A), axis=0))
         erow = jnp.max(jnp.abs(A), axis=1)
-        Dt = 1.0 / jnp.sqrt(_limit(dcol, lo_s, hi_s))
-        Et = 1.0 / jnp.sqrt(_limit(erow, lo_s, hi_s))
+        Dt = 1.0 / jnp.sqrt(_limit(dcol))
+        Et = 1.0 / jnp.sqrt(_limit(erow))
         P = P * Dt[:, None] * Dt[None, :]
         A = A * Et[:, None] * Dt[None, :]
         q = q * Dt
         # mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
         pmean = jnp.sum(jnp.max(jnp.abs(P), axis=0)) / n
-        ct = jnp.maximum(_limit(pmean, lo_s, hi_s), _limit(_amax(q), lo_s, hi_s))
-        ct = 1.0 / _limit(ct, lo_s, hi_s)
+        ct = jnp.maximum(_limit(pmean), _limit(_amax(q)))
+        ct = 1.0 / _limit(ct)
         return P * ct, q * ct, A, D * Dt, E * Et, cs * ct
 
     ones_N = (iN >= 0).astype(jnp.float32)       # traced ones (loop carries must be IR values)
