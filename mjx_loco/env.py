@@ -81,6 +81,7 @@ from mjx_loco import terrain as T
 from mjx_loco.control import trajectories as traj
 from mjx_loco.control import tsid as tsid_lib
 from mjx_loco.qp import QPSettings
+from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS
 from mjx_loco.common import UsageError, check, choice
 
 TERM_NAMES = ("vx", "vy", "swx", "swy", "swz", "swh", "swf", "a")   # eq. (9), in the order of w
@@ -144,10 +145,14 @@ class EnvConfig:
     tsid: tsid_lib.TSIDConfig = tsid_lib.TSIDConfig()
     qp: QPSettings = tsid_lib.controller_qp_settings()   # per-ms solve, warm-started from the previous ms
     qp_reset: QPSettings = tsid_lib.reset_qp_settings()  # the cold solve at reset (the first warm start)
-    # the solve of the first ms after each policy tick, where the new action moves the swing and
-    # velocity references (most of the largest closed-loop residuals sat there); None = `qp`. Opt-in:
-    # e.g. controller_qp_settings(150) costs (150 + 29 * 50) / (30 * 50) = 1.07x the QP work.
-    qp_tick: Optional[QPSettings] = None
+    # The solve of the first ms after each policy tick, where the new action moves the swing and
+    # velocity references; None = `qp`. At 50 iterations that ms's mean primal residual was 8.7e-3
+    # against 9.6e-4 for the other 29 (8 flat CPU envs, 3 s; ad-hoc per-row trace, see RESULTS.md),
+    # and the policy-step mean residual sat at the 1e-3 target (9.95e-4, 16 flat envs, 9 s,
+    # docs/results/walk_flat16_closed_soft_cpu.json). 150 iterations there gave 6.9e-4
+    # (docs/results/walk_flat16_closed_soft_tick150_cpu.json) for (150 + 29 * 50) / (30 * 50) = 1.07x
+    # the QP iterations. Set it with `with_qp(tick_iters=...)`, which keeps its other settings = `qp`.
+    qp_tick: Optional[QPSettings] = tsid_lib.controller_qp_settings(150)
 
     def validate(self) -> "EnvConfig":
         choice("terrain_obs", self.terrain_obs, TERRAIN_OBS)
@@ -170,6 +175,25 @@ class EnvConfig:
               f"command ranges must be (low, high), got vx {self.vx_range} vy {self.vy_range}")
         check(self.map_history >= 1, f"map_history {self.map_history} must be >= 1")
         return self
+
+    def with_qp(self, iters: Optional[int] = None, backend: Optional[str] = None,
+                tick_iters: Optional[int] = None) -> "EnvConfig":
+        """A copy with the per-ms solve's iterations and/or backend changed; the tick solve
+        (`qp_tick`) follows `qp` in everything but its iteration count. tick_iters = 0 drops the
+        separate tick solve (that ms then uses `qp`). One-line UsageError on bad values."""
+        check(iters is None or (isinstance(iters, int) and iters >= 0), f"qp iters {iters!r} must be an int >= 0")
+        check(tick_iters is None or (isinstance(tick_iters, int) and tick_iters >= 0),
+              f"qp tick iters {tick_iters!r} must be an int >= 0 (0 = as every ms)")
+        check(backend is None or backend in QP_BACKENDS, f"unknown qp backend {backend!r}; allowed: {', '.join(QP_BACKENDS)}")
+        qp = self.qp
+        if iters is not None:
+            qp = dataclasses.replace(qp, iters=iters)
+        if backend is not None:
+            qp = dataclasses.replace(qp, backend=backend)
+        tick = self.qp_tick if tick_iters is None else (None if tick_iters == 0 else tick_iters)
+        if tick is not None:
+            tick = dataclasses.replace(qp, iters=tick if isinstance(tick, int) else tick.iters)
+        return dataclasses.replace(self, qp=qp, qp_tick=tick)
 
     @property
     def policy_dt(self) -> float:

@@ -29,7 +29,7 @@ from mjx_loco import _compat
 from mjx_loco import terrain as T
 from mjx_loco.common import (Progress, check, cli_main, config_to_dict, prepare_run_dir, replace_config,
                              write_json)
-from mjx_loco.env import EnvConfig, LocoEnv
+from mjx_loco.env import QP_BACKENDS, EnvConfig, LocoEnv
 from mjx_loco.planner import HeuristicPlanner, PlannerConfig
 
 FLAT = "flat"
@@ -323,7 +323,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     chain.add_argument("--open-chain", dest="closed_chain", action="store_false",
                        help="the open-chain robot")
     p.add_argument("--qp-tick-iters", type=int, default=None,
-                   help="ADMM iterations of the first ms after each policy tick (default: as every ms)")
+                   help="ADMM iterations of the first ms after each policy tick (default: EnvConfig.qp_tick; 0 = as every ms)")
     p.add_argument("--qp-backend", default=None,
                    help="QP solver of the 1 kHz loop: xla (default) | pallas (the fused kernel, qp/fused.py) | auto")
     p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: soft (default, TSIDConfig) | hard")
@@ -339,19 +339,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.families:
         over["families"] = tuple(s.strip() for s in args.families.split(",") if s.strip())
     cfg = validate(replace_config(cfg, over))
-    env_cfg = EnvConfig()
-    if args.qp_iters is not None:
-        check(args.qp_iters >= 0, f"--qp-iters {args.qp_iters} must be >= 0")
-        env_cfg = replace_config(env_cfg, {"qp": dataclasses.replace(env_cfg.qp, iters=args.qp_iters)})
+    check(args.qp_backend in (None,) + QP_BACKENDS,
+          f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
+    env_cfg = EnvConfig().with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters)
     if args.closed_chain is not None:
         env_cfg = replace_config(env_cfg, {"closed_chain": args.closed_chain})
-    if args.qp_backend is not None:   # before qp_tick, which copies env_cfg.qp
-        check(args.qp_backend in ("xla", "pallas", "auto"),
-              f"unknown --qp-backend {args.qp_backend!r}; allowed: xla, pallas, auto")
-        env_cfg = dataclasses.replace(env_cfg, qp=dataclasses.replace(env_cfg.qp, backend=args.qp_backend))
-    if args.qp_tick_iters is not None:
-        check(args.qp_tick_iters >= 0, f"--qp-tick-iters {args.qp_tick_iters} must be >= 0")
-        env_cfg = dataclasses.replace(env_cfg, qp_tick=dataclasses.replace(env_cfg.qp, iters=args.qp_tick_iters))
     if args.contact_mode is not None:
         check(args.contact_mode in ("hard", "soft"), f"unknown --contact-mode {args.contact_mode!r}; allowed: hard, soft")
         env_cfg = dataclasses.replace(env_cfg, tsid=dataclasses.replace(env_cfg.tsid, contact_mode=args.contact_mode))

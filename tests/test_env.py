@@ -227,8 +227,8 @@ def test_random_reset_draws_families_and_terrains():
 
 def test_qp_tick_settings_used_on_the_first_ms_only(env, batch):
     """EnvConfig.qp_tick: the first ms after a policy tick solves with its settings. The same
-    settings as `qp` give the same step up to float rounding (so nothing else changes); more
-    iterations there lower the policy step's mean QP residual (metric qp/prim_res)."""
+    settings as `qp` give the same step as no tick solve (None) up to float rounding (so nothing
+    else changes); more iterations there lower the policy step's mean QP residual (qp/prim_res)."""
     import dataclasses
 
     from mjx_loco.control import tsid as tsid_lib
@@ -237,15 +237,46 @@ def test_qp_tick_settings_used_on_the_first_ms_only(env, batch):
     flat = slice(len(FAMS), len(FAMS) + 1)
     s0, a0 = jax.tree.map(lambda x: x[flat], s0), a0[flat]
     out = {}
-    for name, tick in (("same", env.cfg.qp), ("more", tsid_lib.controller_qp_settings(300))):
+    for name, tick in (("none", None), ("same", env.cfg.qp), ("more", tsid_lib.controller_qp_settings(300))):
         e = LocoEnv(dataclasses.replace(env.cfg, qp_tick=tick))
         out[name] = jax.jit(jax.vmap(e.step))(s0, a0)
-    ref = batch["step"](s0, a0)
     res = {k: float(v.metrics["qp/prim_res"][0]) for k, v in out.items()}
-    r_ref = float(ref.metrics["qp/prim_res"][0])
     # same settings: the same step up to float rounding (another compiled program)
-    np.testing.assert_allclose(np.asarray(out["same"].data.qpos), np.asarray(ref.data.qpos), atol=1e-5)
-    assert abs(res["same"] - r_ref) < 0.05 * r_ref
+    np.testing.assert_allclose(np.asarray(out["same"].data.qpos), np.asarray(out["none"].data.qpos), atol=1e-5)
+    assert abs(res["same"] - res["none"]) < 0.05 * res["none"]
     # more iterations on the first ms: finite, and the policy step's mean residual drops (seen: -40 %)
     assert np.isfinite(np.asarray(out["more"].data.qpos)).all()
     assert res["more"] < 0.8 * res["same"], res
+
+
+def test_with_qp_keeps_the_tick_solve_in_step():
+    """EnvConfig.with_qp: the tick solve follows `qp` (backend, ...) except for its iterations;
+    tick_iters=0 drops it; bad values are one-line UsageErrors."""
+    c = EnvConfig()
+    assert c.qp_tick is not None and c.qp_tick.iters > c.qp.iters   # the default (see EnvConfig.qp_tick)
+    d = c.with_qp(iters=40, backend="pallas")
+    assert d.qp.iters == 40 and d.qp.backend == "pallas"
+    assert d.qp_tick.backend == "pallas" and d.qp_tick.iters == c.qp_tick.iters
+    assert d.qp_tick == dataclasses.replace(d.qp, iters=c.qp_tick.iters)
+    assert c.with_qp(tick_iters=0).qp_tick is None
+    assert c.with_qp(tick_iters=0).with_qp(tick_iters=120).qp_tick.iters == 120
+    for kw in ({"iters": -1}, {"tick_iters": -2}, {"backend": "cuda"}):
+        with pytest.raises(UsageError, match=str(next(iter(kw.values())))):
+            c.with_qp(**kw)
+
+
+def test_residual_trace_row_groups_cover_the_qp(env):
+    """experiments/residual_trace.py splits the QP rows by tsid.build_qp's groups: they must add up to
+    the QP's rows in both contact modes, and the hard mode's 12 contact rows sit after the dynamics."""
+    import dataclasses
+
+    from experiments.residual_trace import TracingController
+
+    for mode in ("soft", "hard"):
+        cfg = dataclasses.replace(env.cfg, tsid=dataclasses.replace(env.cfg.tsid, contact_mode=mode))
+        c = TracingController(cfg, env.m, env.info)
+        names = [g for g, _ in c.groups]
+        assert sum(r for _, r in c.groups) == c.tm.rows(cfg.tsid)
+        assert names[:2] == (["dynamics", "contact"] if mode == "hard" else ["dynamics", "loop"])
+        assert dict(c.groups)["friction"] == 4 * dict(c.groups)["normal"] == 4 * c.tm.n_points
+        assert set(c.metrics0()) >= {"trace/friction_tick", "trace/all_rest_max", "qp/prim_res"}

@@ -230,6 +230,7 @@ def model_counts(env: LocoEnv) -> dict:
     if tm is not None:
         qp = env.cfg.qp
         out.update({"qp_n": int(tm.n_x), "qp_m": int(tm.rows(env.cfg.tsid)), "qp_iters": int(qp.iters),
+                    "qp_tick_iters": None if env.cfg.qp_tick is None else int(env.cfg.qp_tick.iters),
                     "qp_ruiz_iters": int(qp.scaling), "qp_backend": qp.backend,
                     "qp_backend_used": "pallas" if admm._use_fused(qp, jnp.float32) else "xla"})
     return out
@@ -259,6 +260,8 @@ def floor_counts(env: LocoEnv, state_avals, controlled: bool) -> dict:
     f = {"physics": S * phys}
     if controlled and "qp_n" in c:
         n, mm, it, ruiz = c["qp_n"], c["qp_m"], c["qp_iters"], c["qp_ruiz_iters"]
+        if c.get("qp_tick_iters") is not None:   # the first ms of the policy step runs the tick setting
+            it = (c["qp_tick_iters"] + (S - 1) * it) / S
         # mjx_loco.qp (condensed ADMM): Ruiz scaling, K = P + sI + A'RA, chol(K), S = A K^-1 A',
         # iters x one m x m matvec; then x from (z, y) and the residuals
         qp = (ruiz * 4 * (n * n + mm * n) + 2 * mm * n * n + n**3 / 3 + 2 * n * n * mm + 2 * mm * mm * n
@@ -644,7 +647,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--compile-workers", type=int, default=None,
                     help="threads compiling ahead (default: 4 on GPU, 2 on CPU)")
     ap.add_argument("--qp-tick-iters", type=int, default=None,
-                    help="ADMM iterations of the first ms after each policy tick (default: as every ms)")
+                    help="ADMM iterations of the first ms after each policy tick (default: EnvConfig.qp_tick; 0 = as every ms)")
     ap.add_argument("--qp-iters", type=int, default=None, help="warm ADMM iterations per physics step")
     ap.add_argument("--qp-backend", default=None, choices=("xla", "pallas", "auto"),
                     help="QPSettings.backend of the per-ms solve (default: the controller's, auto = the fused "
@@ -665,14 +668,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     # the size sweep and the breakdown run the open chain; the closed chain (the env default since
     # the third session) is the comparison group at --breakdown-envs, as the issue's 30 % rule needs
     base = dataclasses.replace(EnvConfig(), closed_chain=False)
-    if args.qp_iters is not None:
-        check(args.qp_iters >= 0, f"--qp-iters {args.qp_iters} must be >= 0")
-        base = dataclasses.replace(base, qp=dataclasses.replace(base.qp, iters=args.qp_iters))
-    if args.qp_backend is not None:
-        base = dataclasses.replace(base, qp=dataclasses.replace(base.qp, backend=args.qp_backend))
-    if args.qp_tick_iters is not None:
-        check(args.qp_tick_iters >= 0, f"--qp-tick-iters {args.qp_tick_iters} must be >= 0")
-        base = dataclasses.replace(base, qp_tick=dataclasses.replace(base.qp, iters=args.qp_tick_iters))
+    base = base.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     closed = not args.no_closed and (bd > 0)

@@ -81,6 +81,9 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
                 | FLAG_NONFINITE_OUTPUT | FLAG_PRIMAL_INFEASIBLE)
 
 
+# QPSettings.backend values: XLA ops, the fused Pallas kernel (qp/fused.py), or pallas on a GPU when allowed
+BACKENDS = ("xla", "pallas", "auto")
+
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
     """Solver settings. Hashable: `solve` treats them as static (one compile per settings).
@@ -167,7 +170,7 @@ class QPSettings:
             bad(f"QPSettings.prox_every={self.prox_every!r}; must be an int >= 0")
         if not (isinstance(self.unroll, int) and self.unroll >= 1):
             bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
-        if self.backend not in ("xla", "pallas", "auto"):
+        if self.backend not in BACKENDS:
             bad(f"QPSettings.backend={self.backend!r}; allowed: xla, pallas, auto")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
