@@ -64,8 +64,7 @@ qpos/qvel directly.
 from __future__ import annotations
 
 import dataclasses
-import functools
-from typing import Any, Callable, Optional
+from typing import Callable, Optional
 
 import flax.struct
 import jax
@@ -146,9 +145,10 @@ class EnvConfig:
     qp: QPSettings = tsid_lib.controller_qp_settings()   # per-ms solve, warm-started from the previous ms
     qp_reset: QPSettings = tsid_lib.reset_qp_settings()  # the cold solve at reset (the first warm start)
     # The solve of the first ms after each policy tick, where the new action moves the swing and
-    # velocity references; None = `qp`. At 50 iterations that ms's mean primal residual was 8.7e-3
-    # against 9.6e-4 for the other 29 (8 flat CPU envs, 3 s; ad-hoc per-row trace, see RESULTS.md),
-    # and the policy-step mean residual sat at the 1e-3 target (9.95e-4, 16 flat envs, 9 s,
+    # velocity references; None = `qp`. At 50 iterations that ms's mean primal residual was 8.9e-3
+    # against 1.1e-3 for the others (8 flat CPU envs, 3 s, `python -m experiments.residual_trace`,
+    # docs/results/residual_trace_flat_tick0_cpu.json), and the policy-step mean residual sat at
+    # the 1e-3 target (9.95e-4, 16 flat envs, 9 s,
     # docs/results/walk_flat16_closed_soft_cpu.json). 150 iterations there gave 6.9e-4
     # (docs/results/walk_flat16_closed_soft_tick150_cpu.json) for (150 + 29 * 50) / (30 * 50) = 1.07x
     # the QP iterations. Set it with `with_qp(tick_iters=...)`, which keeps its other settings = `qp`.

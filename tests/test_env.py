@@ -268,8 +268,6 @@ def test_with_qp_keeps_the_tick_solve_in_step():
 def test_residual_trace_row_groups_cover_the_qp(env):
     """experiments/residual_trace.py splits the QP rows by tsid.build_qp's groups: they must add up to
     the QP's rows in both contact modes, and the hard mode's 12 contact rows sit after the dynamics."""
-    import dataclasses
-
     from experiments.residual_trace import TracingController
 
     for mode in ("soft", "hard"):

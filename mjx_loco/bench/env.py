@@ -43,7 +43,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import dataclasses
-import math
 import os
 import sys
 import time

@@ -171,7 +171,7 @@ class QPSettings:
         if not (isinstance(self.unroll, int) and self.unroll >= 1):
             bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
         if self.backend not in BACKENDS:
-            bad(f"QPSettings.backend={self.backend!r}; allowed: xla, pallas, auto")
+            bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
         if self.backend == "pallas":
