@@ -81,11 +81,8 @@ class TracingController(E.TSIDController):
 
     def __call__(self, mx, d, refs, cstate, settings=None):
         warm, stance_prev = cstate
-        tau, sol, out = self._solve(mx, d, refs, warm, self.qp if settings is None else settings)
-        m = {"qp/prim_res": out.prim_res, "qp/dual_res": out.dual_res,
-             "qp/prim_res_max": out.prim_res, "qp/dual_res_max": out.dual_res,
-             "qp/viol_max": out.viol, "qp/dyn_res_max": out.dyn_res,
-             "qp/failed": (~sol.ok).astype(jnp.float32), "qp/not_converged": (~sol.converged).astype(jnp.float32)}
+        tau, sol, m = super().__call__(mx, d, refs, warm, settings)
+        m = dict(m)
         qp, _ = tsid_lib.build_qp(self.tm, self.tcfg, mx, d, self.refs(refs), jax.nn.one_hot(refs.stance, 2))
         r = jnp.abs(qp.A @ sol.x - sol.z)
         vals, o = {}, 0
@@ -93,7 +90,7 @@ class TracingController(E.TSIDController):
             if rows:
                 vals[name] = jnp.max(r[o:o + rows])
             o += rows
-        vals["all"] = out.prim_res
+        vals["all"] = m["qp/prim_res"]
         tick = jnp.asarray(settings is not None)
         td = (refs.stance != stance_prev) & ~tick
         part = {"tick": tick, "touchdown": td, "rest": ~tick & ~td}
