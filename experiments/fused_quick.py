@@ -22,7 +22,7 @@ def main():
     ap.add_argument("--n", type=int, default=42)
     ap.add_argument("--m", type=int, default=58)
     ap.add_argument("--iters", type=int, default=50)
-    ap.add_argument("--warps", default="4,8")
+    ap.add_argument("--warps", default="8,16")
     a = ap.parse_args()
     rng = np.random.default_rng(0)
     B, n, m = 1024, a.n, a.m
@@ -53,7 +53,12 @@ def main():
     print(f"{jax.devices()[0].device_kind}, jax {jax.__version__}, batch {a.batch}, n={n}, m={m}, {a.iters} it")
     for name, st in rows:
         t0 = time.perf_counter()
-        s = jax.block_until_ready(solve(*args, st, warm=warm))
+        try:
+            s = jax.block_until_ready(solve(*args, st, warm=warm))
+        except Exception as e:  # report and go on: one failing kernel variant must not hide the rest
+            msg = "".join(ch for ch in repr(e) if ch.isprintable())
+            print(f"| {name} | FAILED | {msg[:3000]} |", flush=True)
+            continue
         first = time.perf_counter() - t0
         ts = []
         for _ in range(5):

@@ -41,7 +41,8 @@ def row_groups(ctrl: E.TSIDController) -> list[tuple[str, int]]:
     groups = [("dynamics", len(info.unactuated_dofs))]
     if cfg.contact_mode == "hard":
         groups.append(("contact", 12))
-    groups += [("loop", tm.n_lambda), ("friction", 4 * P), ("normal", P), ("torque", len(info.actuator_dofs))]
+    groups += [("loop", tm.n_lambda), ("friction", 4 * P), ("normal", P if cfg.normal_rows else 0),
+               ("torque", len(info.actuator_dofs))]
     assert sum(g[1] for g in groups) == tm.rows(cfg), (groups, tm.rows(cfg))
     return groups
 
@@ -150,7 +151,9 @@ def run_trace(envs: int, steps: int, family: str, env_cfg: E.EnvConfig, seed: in
     stats["ms_per_part"] = {p: n_ms[p] * env_cfg.n_substeps for p in PARTS}
     return {"envs": envs, "steps": steps, "family": family, "alive_frac": float(alive[-1].mean()),
             "qp_iters": env_cfg.qp.iters, "qp_tick_iters": env_cfg.qp_tick.iters,
+            "qp_ruiz": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
             "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode,
+            "normal_rows": env_cfg.tsid.normal_rows,
             "backend": jax.default_backend(), "stats": stats}
 
 
@@ -161,6 +164,11 @@ def main(argv=None):
     ap.add_argument("--family", default="flat", help="flat or one of " + ", ".join(T.FAMILIES))
     ap.add_argument("--qp-iters", type=int, default=None)
     ap.add_argument("--qp-tick-iters", type=int, default=None, help="0 = the tick ms solves as every ms")
+    ap.add_argument("--qp-ruiz", type=int, default=None,
+                    help="Ruiz steps per solve (QPSettings.scaling) of the per-ms and tick solves")
+    ap.add_argument("--qp-warm-scaling", type=int, default=None, choices=(0, 1),
+                    help="1: start each solve's equilibration from the last ms's (QPSettings.warm_scaling)")
+    ap.add_argument("--no-normal-rows", action="store_true", help="TSIDConfig.normal_rows=False")
     ap.add_argument("--open-chain", action="store_true")
     ap.add_argument("--out", default=None, help="write the statistics as JSON here")
     a = ap.parse_args(argv)
@@ -171,6 +179,14 @@ def main(argv=None):
                                           closed_chain=not a.open_chain),
                               episode_length=max(E.EnvConfig().episode_length, a.steps))
     cfg = cfg.with_qp(iters=a.qp_iters, tick_iters=a.qp_tick_iters)
+    if a.no_normal_rows:
+        cfg = dataclasses.replace(cfg, tsid=dataclasses.replace(cfg.tsid, normal_rows=False))
+    sc = {k: v for k, v in (("scaling", a.qp_ruiz), ("warm_scaling", None if a.qp_warm_scaling is None
+                                                      else bool(a.qp_warm_scaling))) if v is not None}
+    if sc:
+        cfg = dataclasses.replace(cfg, qp=dataclasses.replace(cfg.qp, **sc).validate(),
+                                  qp_tick=None if cfg.qp_tick is None
+                                  else dataclasses.replace(cfg.qp_tick, **sc).validate())
     res = run_trace(a.envs, a.steps, a.family, cfg)
     print(f"alive at the end: {res['alive_frac']:.2f}; qp iters {res['qp_iters']}, tick {res['qp_tick_iters']}")
     for k in ("qp/prim_res", "qp/prim_res_max"):

@@ -189,7 +189,7 @@ class EnvConfig:
         if iters is not None:
             qp = dataclasses.replace(qp, iters=iters)
         if backend is not None:
-            qp = dataclasses.replace(qp, backend=backend)
+            qp = qp.with_backend(backend)
         tick = self.qp_tick if tick_iters is None else (None if tick_iters == 0 else tick_iters)
         if tick is not None:
             tick = dataclasses.replace(qp, iters=tick if isinstance(tick, int) else tick.iters)

@@ -242,7 +242,10 @@ def _summary(cfg: WalkConfig, env_cfg: EnvConfig, planner_cfg: PlannerConfig, pa
            "env": {"controller": env_cfg.controller, "qp_iters": env_cfg.qp.iters, "qp_backend": env_cfg.qp.backend,
                    "qp_tick_iters": None if env_cfg.qp_tick is None else env_cfg.qp_tick.iters,
                    "n_substeps": env_cfg.n_substeps, "step_duration": env_cfg.step_duration,
-                   "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode},
+                   "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode,
+                   "normal_rows": env_cfg.tsid.normal_rows,
+                   "qp_ruiz_iters": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
+                   "qp_pallas_warps": env_cfg.qp.pallas_warps},
            "steps": cfg.steps, "complete": complete, "families": {}}
     for i, f in enumerate(REPORT_FAMILIES):
         if f not in cfg.families:
@@ -327,6 +330,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--qp-backend", default=None,
                    help="QP solver of the 1 kHz loop: xla (default) | pallas (the fused kernel, qp/fused.py) | auto")
     p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: soft (default, TSIDConfig) | hard")
+    p.add_argument("--no-normal-rows", action="store_true",
+                   help="drop the TSID's 0 <= f_n <= f_max rows (TSIDConfig.normal_rows=False: 8 fewer QP rows)")
     p.add_argument("--perceptive", action="store_true",
                    help="planner lands at the observed terrain height (raw height map), instead of blind")
     args = p.parse_args(argv)
@@ -347,6 +352,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.contact_mode is not None:
         check(args.contact_mode in ("hard", "soft"), f"unknown --contact-mode {args.contact_mode!r}; allowed: hard, soft")
         env_cfg = dataclasses.replace(env_cfg, tsid=dataclasses.replace(env_cfg.tsid, contact_mode=args.contact_mode))
+    if args.no_normal_rows:
+        env_cfg = dataclasses.replace(env_cfg, tsid=dataclasses.replace(env_cfg.tsid, normal_rows=False))
     run = prepare_run_dir(args.run or f"runs/walk-{args.preset}", force=args.force)
     res = run_walk(cfg, env_cfg, PlannerConfig(perceptive=args.perceptive), out_path=Path(run) / "walk.json")
     res["preset"] = args.preset

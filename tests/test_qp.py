@@ -216,6 +216,50 @@ def test_warm_start_from_previous_solution(tsid_batch):
     assert np.median(e) < np.median(e_prev)
 
 
+def test_warm_scaling_reuses_the_previous_equilibration(tsid_batch):
+    """QPSettings.warm_scaling: the solve starts from the warm start's equilibration. With 0 Ruiz
+    steps from the previous solve's scaling it keeps that scaling exactly and is as accurate as
+    10 steps from the identity, and its iterates differ from an unscaled solve's (the scaling is
+    applied to the data, not only passed through)."""
+    from mjx_loco.bench.qp import perturb
+
+    b, r = tsid_batch
+    idx = np.arange(SMALL)
+    bb, rx = b.take(idx), r.x[idx]
+    n, m = bb.q.shape[1], bb.l.shape[1]
+    prev = solve(*perturb(bb, 0.01, seed=1).as_f32().arrays)
+    assert prev.scale_d.shape == (SMALL, n) and prev.scale_e.shape == (SMALL, m) and prev.scale_c.shape == (SMALL,)
+    args = bb.as_f32().arrays
+    ruiz10 = solve(*args, WARM, warm=prev)
+    reuse = solve(*args, QPSettings.warm(25, scaling=0, warm_scaling=True), warm=prev)
+    plain = solve(*args, QPSettings.warm(25, scaling=0), warm=prev)
+    np.testing.assert_array_equal(np.asarray(reuse.scale_d), np.asarray(prev.scale_d))
+    np.testing.assert_array_equal(np.asarray(reuse.scale_e), np.asarray(prev.scale_e))
+    e10, er = (np.median(ref.rel_err(s.x, rx)) for s in (ruiz10, reuse))
+    assert er <= 2 * e10, (er, e10)
+    assert np.abs(np.asarray(reuse.x) - np.asarray(plain.x)).max() > 1e-3 * np.abs(rx).max()
+    # a warm start without a scaling starts from the identity; bad entries count as 1
+    bad = prev.replace(scale_d=prev.scale_d.at[0, 0].set(jnp.nan), scale_e=prev.scale_e.at[1, 0].set(-1.0),
+                       scale_c=prev.scale_c.at[2].set(jnp.inf))
+    sb = solve(*args, QPSettings.warm(25, scaling=0, warm_scaling=True), warm=bad)
+    assert np.isfinite(np.asarray(sb.x)).all() and np.isfinite(np.asarray(sb.scale_d)).all()
+    assert float(sb.scale_d[0, 0]) == 1.0 and float(sb.scale_e[1, 0]) == 1.0 and float(sb.scale_c[2]) == 1.0
+    none = solve(*args, QPSettings.warm(25, scaling=0, warm_scaling=True),
+                 warm=QPWarmStart(x=prev.x, z=prev.z, y=prev.y, rho=prev.rho))
+    np.testing.assert_array_equal(np.asarray(none.x), np.asarray(plain.x))
+
+
+def test_warm_scaling_is_xla_only():
+    """The fused kernel takes no start scaling: asking for both is refused, and with_backend
+    moves a warm_scaling setting to OSQP's equilibration."""
+    s = QPSettings.warm(50, scaling=1, warm_scaling=True)
+    with pytest.raises(UsageError, match="warm_scaling"):
+        QPSettings.warm(50, scaling=1, warm_scaling=True, backend="pallas").validate()
+    k = s.with_backend("pallas")
+    assert (k.backend, k.scaling, k.warm_scaling, k.iters) == ("pallas", 10, False, 50)
+    assert s.with_backend("xla") == s
+
+
 def test_bad_cases_finite_and_flagged(tsid_batch):
     """Zero torque limits, NaN / inf entries, inverted and contradictory bounds: finite output, flags.
     (SMALL QPs: the default settings' compile is shared with the bench's --quick.)"""

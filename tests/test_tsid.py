@@ -12,6 +12,7 @@ import scipy.sparse as sp
 from mujoco import mjx
 
 from mjx_loco import robot
+from mjx_loco.common import UsageError
 from mjx_loco.control import trajectories as TR
 from mjx_loco.control import tsid as T
 from mjx_loco.qp import controller_qps, solve
@@ -288,6 +289,60 @@ def test_stepping_in_place(closed_loop_open):
     # the swing foot follows its reference (a 6 cm apex) to within a couple of cm
     assert np.abs(swing - ref).max(axis=1).mean() < 0.02
     assert swing[:, 2].max() > 0.04
+
+
+def test_normal_rows_off_is_the_qp_without_f_max(setup):
+    """TSIDConfig.normal_rows=False drops the 0 <= f_n <= f_max rows: m falls by one per contact
+    point. With OSQP at 1e-9 on random states (double and single support, default soft rows):
+    where no f_max bound is active the optimal cost is the same (the pyramid implies f_n >= 0, and
+    its swing-foot equalities still force f = 0); where one is, the QP without it is a relaxation
+    (lower cost, f_n above f_max). (Costs, not x: the qdd block has flat directions, so x at
+    eps 1e-9 is not unique enough to compare.)"""
+    import dataclasses
+
+    S = setup
+    base = T.TSIDConfig()
+    off = dataclasses.replace(base, normal_rows=False)
+    assert S.tm.rows(off) == S.tm.rows(base) - S.tm.n_points
+
+    def builder(cfg):
+        @jax.jit
+        def build(dx, refs, stance):
+            dx = mjx.fwd_velocity(S.mx, mjx.fwd_position(S.mx, dx))
+            return T.build_qp(S.tm, cfg, S.mx, dx, refs, stance)
+        return build
+
+    def cost(qp, x):
+        P, q = np.asarray(qp.P, np.float64), np.asarray(qp.q, np.float64)
+        return 0.5 * x @ P @ x + q @ x
+
+    b_on, b_off = builder(base), builder(off)
+    per_foot = len(S.info.contact_sites[0])
+    f_max_active = []
+    for seed, stance in ((1, (1.0, 1.0)), (2, (1.0, 0.0)), (3, (0.0, 1.0))):
+        d, refs = S.random_state(seed)
+        dx = mjx.put_data(S.m, d)
+        (q_on, _), (q_off, a_off) = b_on(dx, refs, jnp.array(stance)), b_off(dx, refs, jnp.array(stance))
+        assert q_off.A.shape == (S.tm.rows(off), S.tm.n_x)
+        x_on, x_off = _osqp(q_on), _osqp(q_off)
+        c_on, c_off = cost(q_on, x_on), cost(q_off, x_off)
+        assert c_off <= c_on + 1e-6 * abs(c_on)            # a relaxation
+        _, f_on, _ = T.unpack(S.tm, off, jnp.asarray(x_on))
+        fn_on = np.einsum("pc,pc->p", np.asarray(f_on), np.repeat(np.asarray(a_off.kin.foot_rot)[:, :, 2], per_foot, 0))
+        active = bool((fn_on > base.f_max - 1e-3).any())
+        f_max_active.append(active)
+        if not active:
+            assert abs(c_off - c_on) <= 1e-6 * abs(c_on), (c_on, c_off)
+        _, f_off, _ = T.unpack(S.tm, off, jnp.asarray(x_off))
+        f_off = np.asarray(f_off)
+        fn_off = np.einsum("pc,pc->p", f_off, np.repeat(np.asarray(a_off.kin.foot_rot)[:, :, 2], per_foot, 0))
+        assert (fn_off > -1e-6).all()
+        swing = np.repeat(1.0 - np.asarray(stance), per_foot) > 0
+        if swing.any():
+            assert np.abs(f_off[swing]).max() < 1e-6
+    assert not all(f_max_active)     # the equal-cost branch ran
+    with pytest.raises(UsageError, match="normal_rows=False needs f_min=0"):
+        T.TSIDConfig(normal_rows=False, f_min=5.0)
 
 
 def test_soft_contact_mode(setup):

@@ -230,7 +230,8 @@ def model_counts(env: LocoEnv) -> dict:
         qp = env.cfg.qp
         out.update({"qp_n": int(tm.n_x), "qp_m": int(tm.rows(env.cfg.tsid)), "qp_iters": int(qp.iters),
                     "qp_tick_iters": None if env.cfg.qp_tick is None else int(env.cfg.qp_tick.iters),
-                    "qp_ruiz_iters": int(qp.scaling), "qp_backend": qp.backend,
+                    "qp_ruiz_iters": int(qp.scaling), "qp_warm_scaling": bool(qp.warm_scaling),
+                    "qp_backend": qp.backend, "qp_pallas_warps": int(qp.pallas_warps),
                     "qp_backend_used": "pallas" if admm._use_fused(qp, jnp.float32) else "xla"})
     return out
 
@@ -263,6 +264,8 @@ def floor_counts(env: LocoEnv, state_avals, controlled: bool) -> dict:
             it = (c["qp_tick_iters"] + (S - 1) * it) / S
         # mjx_loco.qp (condensed ADMM): Ruiz scaling, K = P + sI + A'RA, chol(K), S = A K^-1 A',
         # iters x one m x m matvec; then x from (z, y) and the residuals
+        # (a scaling started from the last ms's: one more pass over P and A to apply it)
+        ruiz = ruiz + (1 if c.get("qp_warm_scaling") else 0)
         qp = (ruiz * 4 * (n * n + mm * n) + 2 * mm * n * n + n**3 / 3 + 2 * n * n * mm + 2 * mm * mm * n
               + it * (2 * mm * mm + 12 * mm) + 6 * (mm * n + n * n))
         k_task = 18 + len(env.info.leg_dofs)   # base 6, feet 2 x 6, posture
@@ -651,6 +654,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--qp-backend", default=None, choices=("xla", "pallas", "auto"),
                     help="QPSettings.backend of the per-ms solve (default: the controller's, auto = the fused "
                          "Pallas kernel on a GPU)")
+    ap.add_argument("--no-normal-rows", action="store_true",
+                    help="TSIDConfig(normal_rows=False): drop the 8 normal-force rows of the QP")
     ap.add_argument("--out", default="runs/bench-env")
     args = ap.parse_args(argv)
     q = args.quick
@@ -668,6 +673,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     # the third session) is the comparison group at --breakdown-envs, as the issue's 30 % rule needs
     base = dataclasses.replace(EnvConfig(), closed_chain=False)
     base = base.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters)
+    if args.no_normal_rows:
+        base = dataclasses.replace(base, tsid=dataclasses.replace(base.tsid, normal_rows=False))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     closed = not args.no_closed and (bd > 0)

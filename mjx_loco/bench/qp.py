@@ -72,6 +72,8 @@ def _parse(argv):
                    help="QPs: the controller's own (tsid.build_qp) or tsid_like's stand-in "
                         "(default: controller when mujoco-mjx imports, else tsid_like)")
     p.add_argument("--closed-chain", action="store_true", help="--source controller: the closed-chain robot")
+    p.add_argument("--no-normal-rows", action="store_true",
+                   help="--source controller: TSIDConfig(normal_rows=False), 8 fewer rows")
     p.add_argument("--pool", type=int, default=None, help="unique QPs generated (default 1024)")
     p.add_argument("--osqp-n", type=int, default=None, help="QPs timed with OSQP (default 500)")
     p.add_argument("--reps", type=int, default=None, help="timed calls per setting (default 5)")
@@ -89,8 +91,12 @@ def _parse(argv):
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
-    p.add_argument("--pallas-warps", default="4",
-                   help="comma-separated Triton warps per program for the pallas rows (default 4)")
+    p.add_argument("--pallas-warps", default="16",
+                   help="comma-separated Triton warps per program for the pallas rows (default 16, "
+                        "QPSettings' default)")
+    p.add_argument("--warm-scaling", action="store_true",
+                   help="warm XLA rows start each solve's equilibration from the previous solution's, with "
+                        "one Ruiz step (QPSettings scaling=1, warm_scaling=True) instead of 10 from the identity")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.warm_backends is not None:
@@ -124,6 +130,7 @@ def _parse(argv):
     check(not (a.accel_box and a.source == "controller"),
           "--accel-box: only with --source tsid_like (the controller's QP has no such rows)")
     check(not (a.closed_chain and a.source == "tsid_like"), "--closed-chain: only with --source controller")
+    check(not (a.no_normal_rows and a.source == "tsid_like"), "--no-normal-rows: only with --source controller")
     return a
 
 
@@ -135,16 +142,20 @@ def _have_mjx() -> bool:
     return True
 
 
-def make_pool(source: str, n: int, seed: int, accel_box: bool = False, closed_chain: bool = False):
+def make_pool(source: str, n: int, seed: int, accel_box: bool = False, closed_chain: bool = False,
+              normal_rows: bool = True):
     """`n` QPs (tsid_like.QPBatch, float64) from `source`, and a one-line description of them."""
     if source == "controller":
         if not _have_mjx():
             raise UsageError("--source controller needs mujoco-mjx (pip install mujoco-mjx), or pass --source tsid_like")
+        from mjx_loco.control.tsid import TSIDConfig
         from mjx_loco.qp import controller_qps
 
         chain = "closed" if closed_chain else "open"
-        return (controller_qps.controller_batch(n, seed=seed, closed_chain=closed_chain),
-                f"mjx_loco.qp.controller_qps.controller_batch ({chain} chain, TSIDConfig() defaults)")
+        cfg = TSIDConfig(normal_rows=normal_rows)
+        return (controller_qps.controller_batch(n, seed=seed, closed_chain=closed_chain, cfg=cfg),
+                f"mjx_loco.qp.controller_qps.controller_batch ({chain} chain, TSIDConfig() defaults"
+                + ("" if normal_rows else " but normal_rows=False") + ")")
     from mjx_loco.qp import tsid_like
 
     return (tsid_like.generate(n, seed=seed, accel_box=accel_box),
@@ -275,10 +286,13 @@ def _main(argv: Sequence[str] | None = None) -> None:
     import dataclasses
 
     warm_s = dataclasses.replace(warm_s, backend="xla")   # the "warm" rows: the XLA program
+    if a.warm_scaling:
+        warm_s = dataclasses.replace(warm_s, scaling=1, warm_scaling=True).validate()
     if a.warm_backends is None:
         a.warm_backends = ["xla", "pallas"] if jax.default_backend() == "gpu" else ["xla"]
     # extra warm rows: the same settings as one fused kernel per QP (mjx_loco.qp.fused)
-    fused_s = {f"fused-w{w}": dataclasses.replace(warm_s, backend="pallas", pallas_warps=w)
+    # (with_backend: the kernel takes no start scaling, so it equilibrates from the identity)
+    fused_s = {f"fused-w{w}": dataclasses.replace(warm_s.with_backend("pallas"), pallas_warps=w)
                for w in a.pallas_warps} if "pallas" in a.warm_backends else {}
     speed = {k: v for k, v in (("matvec", a.matvec), ("unroll", a.unroll)) if v is not None}
     if speed:
@@ -301,7 +315,8 @@ def _main(argv: Sequence[str] | None = None) -> None:
     except ImportError as e:
         raise UsageError(f"the QP bench needs mujoco and osqp ({e}); install them (pip install mujoco osqp)") from None
     t0 = time.perf_counter()
-    pool, pool_desc = make_pool(a.source, a.pool, a.seed, accel_box=a.accel_box, closed_chain=a.closed_chain)
+    pool, pool_desc = make_pool(a.source, a.pool, a.seed, accel_box=a.accel_box, closed_chain=a.closed_chain,
+                                normal_rows=not a.no_normal_rows)
     prev = perturb(pool, a.perturb, a.seed + 1)
     t_gen = time.perf_counter() - t0
     n, m = pool.q.shape[1], pool.l.shape[1]
@@ -331,16 +346,18 @@ def _main(argv: Sequence[str] | None = None) -> None:
     ok_ref = r_ref.solved
     result["floor_cold"] = floor_model(n, m, cold_s.iters, cold_s.prox_every)
     result["floor_warm"] = floor_model(n, m, warm_s.iters, warm_s.prox_every)
-    result["floor_fused"] = fused_floor(n, m, warm_s.iters, warm_s.scaling, warm_s.prox_every)
+    fs = warm_s.with_backend("pallas")
+    result["floor_fused"] = fused_floor(n, m, fs.iters, fs.scaling, fs.prox_every)
 
     def cold_fn(P, q, A, l, u):
         return solve(P, q, A, l, u, cold_s)
 
     def warm_with(settings):
-        def fn(P, q, A, l, u, wx, wz, wy, wrho):
+        def fn(P, q, A, l, u, wx, wz, wy, wrho, wd, we, wc):
             from mjx_loco.qp import QPWarmStart
 
-            return solve(P, q, A, l, u, settings, warm=QPWarmStart(x=wx, z=wz, y=wy, rho=wrho))
+            return solve(P, q, A, l, u, settings, warm=QPWarmStart(x=wx, z=wz, y=wy, rho=wrho,
+                                                                   scale_d=wd, scale_e=we, scale_c=wc))
         return fn
 
     warm_fn = warm_with(warm_s)
@@ -365,7 +382,9 @@ def _main(argv: Sequence[str] | None = None) -> None:
             # (b) warm: previous millisecond = cold solution of the perturbed QP
             prev_sol = jax.block_until_ready(cold_j(*old))
             wrho = prev_sol.rho if warm_rho is None else jnp.full_like(prev_sol.rho, warm_rho)
-            wargs = cur + (prev_sol.x, prev_sol.z, prev_sol.y, wrho)
+            # the previous solve's equilibration too (used by settings with warm_scaling)
+            wargs = cur + (prev_sol.x, prev_sol.z, prev_sol.y, wrho, prev_sol.scale_d, prev_sol.scale_e,
+                           prev_sol.scale_c)
             variants = ([("warm", warm_j)] if "xla" in a.warm_backends else []) + \
                 [(k, warm_with(v)) for k, v in fused_s.items() if k not in result.get("failed", {})]
             for key, fn in list(variants):

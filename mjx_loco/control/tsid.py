@@ -14,6 +14,7 @@ QP (eq. (7)) over x = [qdd (nv), f_c (3 per contact point, 4 points per foot), l
          loop closure                             (2 rows per planar connect, 3 otherwise)  [eq.]
          friction pyramid, 4 sides per point, in the foot frame                             [ineq.]
          0 <= f_n <= f_max (f_n = 0 on a swing foot: static shapes, no branching)          [ineq.]
+                                                  (optional: TSIDConfig.normal_rows)
          |tau| <= tau_max, tau = S_a (M qdd + h - J_c^T f_c - N^T lambda)                  [ineq.]
 Task accelerations are the PD law of eq. (8): A_i = A_i* + Kp log(X_m^T X*) + Kd (V* - V_m).
 
@@ -94,6 +95,11 @@ class TSIDConfig:
     mu: float = 0.6             # friction coefficient of the pyramid (MuJoCo floor: 1.0)
     f_max: float = 600.0        # N per contact point (normal)
     f_min: float = 0.0          # N per stance contact point (normal)
+    # The 0 <= f_n <= f_max rows, one per contact point (8). False drops them: with f_min = 0 the
+    # pyramid already implies f_n >= 0 (add its +t and -t rows), a swing foot's four pyramid rows
+    # become equalities (l = u = 0, which forces f = 0), and f_max is not enforced. m 58 -> 50 on
+    # the open chain and 66 -> 58 on the closed one, whose fused-kernel tile then is 64 rows, not 128.
+    normal_rows: bool = True
     kd_contact: float = 0.0     # stance-foot velocity damping in the contact rows (1/s)
     # "hard": the stance-foot acceleration rows are equality constraints (paper III-E).
     # "soft": the same rows enter the cost with weight w_contact instead (= a hard constraint
@@ -126,9 +132,12 @@ class TSIDConfig:
     warm_reset_res: float = 10.0
 
     def __post_init__(self):
+        from mjx_loco.common import UsageError
         if self.contact_mode not in ("soft", "hard"):
-            from mjx_loco.common import UsageError
             raise UsageError(f"TSIDConfig.contact_mode={self.contact_mode!r}; allowed: soft, hard")
+        if not self.normal_rows and self.f_min != 0:
+            raise UsageError(f"TSIDConfig.normal_rows=False needs f_min=0 (the pyramid implies f_n >= 0), "
+                             f"got f_min={self.f_min!r}")
 
 
 @struct.dataclass
@@ -193,7 +202,8 @@ class TSIDModel:
         """QP rows m under cfg (the 12 stance-contact rows only with contact_mode='hard')."""
         i = self.info
         hard = 12 if cfg.contact_mode == "hard" else 0
-        return len(i.unactuated_dofs) + hard + self.n_lambda + 5 * self.n_points + i.nu
+        per_point = 5 if cfg.normal_rows else 4
+        return len(i.unactuated_dofs) + hard + self.n_lambda + per_point * self.n_points + i.nu
 
 
 def make_tsid_model(m: mujoco.MjModel, info: Optional[RobotInfo] = None) -> TSIDModel:
@@ -572,11 +582,15 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     blockdiag = lambda blk: jnp.einsum("pkc,pq->pkqc", blk, eyeP).reshape(P_pts * blk.shape[1], nf)
     Afr = blockdiag(fr)
     rows_A.append(jnp.concatenate([jnp.zeros((4 * P_pts, nv)), Afr, jnp.zeros((4 * P_pts, nl))], axis=1))
-    rows_l.append(jnp.full(4 * P_pts, -jnp.inf)); rows_u.append(jnp.zeros(4 * P_pts))
-    # normal force bounds (zero on a swing foot)
-    An = blockdiag(nz[:, None, :])
-    rows_A.append(jnp.concatenate([jnp.zeros((P_pts, nv)), An, jnp.zeros((P_pts, nl))], axis=1))
-    rows_l.append(pt_stance * cfg.f_min / sf); rows_u.append(pt_stance * cfg.f_max / sf)
+    if cfg.normal_rows:
+        rows_l.append(jnp.full(4 * P_pts, -jnp.inf)); rows_u.append(jnp.zeros(4 * P_pts))
+        # normal force bounds (zero on a swing foot)
+        An = blockdiag(nz[:, None, :])
+        rows_A.append(jnp.concatenate([jnp.zeros((P_pts, nv)), An, jnp.zeros((P_pts, nl))], axis=1))
+        rows_l.append(pt_stance * cfg.f_min / sf); rows_u.append(pt_stance * cfg.f_max / sf)
+    else:
+        # swing points: the four sides at equality 0 force f = 0 (TSIDConfig.normal_rows)
+        rows_l.append(jnp.where(jnp.repeat(pt_stance, 4) > 0, -jnp.inf, 0.0)); rows_u.append(jnp.zeros(4 * P_pts))
     # torque limits: tau = (M qdd + h - Jc^T f - N^T lam)_act
     tmax = jnp.array(info.torque_limits)
     rows_A.append(dyn_s[act]); rows_l.append((-tmax - h[act]) / sf); rows_u.append((tmax - h[act]) / sf)
@@ -639,7 +653,14 @@ def controller_qp_settings(iters: int = 50, **kw):
     halves the error against OSQP. The warm solve is dominated by its per-QP setup (scaling,
     factorisation, S = A K^-1 A^T), so the extra iterations cost less than their share suggests
     (BENCHMARKS.md). ρ stays at TSIDConfig.qp_rho = 0.01: ρ = 1e-3 looked better on the recorded
-    chain but gave residual spikes up to 7, and falls, in closed loop."""
+    chain but gave residual spikes up to 7, and falls, in closed loop.
+
+    Equilibration: OSQP's 10 Ruiz steps per solve. `scaling=1, warm_scaling=True` (one step from
+    the last ms's scaling) made the open-chain env 8-19 % faster (1024-8192 envs) on an H100 with
+    the XLA backend, but the flat-ground closed-loop residual of the walk demo's full preset rose
+    from 7.6e-4 to 1.23e-3, above the 1e-3 target (BENCHMARKS.md, session 6): the scaling lags
+    for a few ms after each touchdown, when P jumps. The fused kernel (backend="pallas") made the
+    same env 13 % faster at 4096 envs with OSQP's scaling."""
     from mjx_loco.qp import QPSettings
     kw.setdefault("polish_rounds", 0)
     return QPSettings.warm(iters, **kw)

@@ -112,6 +112,15 @@ class QPSettings:
     rho_eq_scale: float = 1e3        # ρ_eq = rho_eq_scale·ρ on equality rows; OSQP's RHO_EQ_OVER_RHO_INEQ
     rho_min: float = RHO_MIN         # ρ of free rows
     scaling: int = 10                # Ruiz equilibration iterations (0 = off); OSQP default 10
+    # Start the equilibration from the warm start's scaling (QPSolution.scale_d/e/c) instead of
+    # the identity, then run `scaling` Ruiz steps from there. Any positive diagonal scaling
+    # leaves the QP's solution unchanged; only conditioning depends on it. For a QP that changes
+    # little between calls (the 1 kHz loop), one step from the last call's scaling stays near
+    # the Ruiz fixed point at a tenth of the passes over P and A, except for a few calls after a
+    # jump in P (a touchdown): in the closed loop that cost accuracy, so it is off by default
+    # (control.tsid.controller_qp_settings has the numbers). A warm start without a scaling
+    # starts from the identity. XLA backend only.
+    warm_scaling: bool = False
     rho_updates: Tuple[int, ...] = (50, 100, 150, 200, 300, 400, 600, 800, 1000)  # ρ re-estimated (refactors K)
     eps_abs: float = 1e-3            # only for FLAG_NOT_CONVERGED (OSQP defaults)
     eps_rel: float = 1e-3
@@ -126,10 +135,14 @@ class QPSettings:
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
-    # The default stays "xla" everywhere (the controller's too) until the kernel has compiled
-    # and been timed on a GPU: so far it is verified only up to its Triton module (see fused.py).
+    # The default is "xla" (the controller's too). On an H100 in session 6 the kernel ran the
+    # open-chain env 13 % faster than XLA with the same residuals, but it has not been timed on
+    # the closed chain (the env default: m = 66 pads to 128 rows) nor run through a whole walk.
     backend: str = "xla"
-    pallas_warps: int = 4            # Triton warps per program of the fused kernel (speed only)
+    # Triton warps per program of the fused kernel (speed only). 16: on an H100, 16384 random
+    # n 42 / m 58 QPs at 50 iterations ran at 0.31M, 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32
+    # (experiments/fused_quick.py, docs/bench/h100-s6/).
+    pallas_warps: int = 16
 
     @staticmethod
     def warm(iters: int = 25, **kw) -> "QPSettings":
@@ -141,6 +154,15 @@ class QPSettings:
         kw.setdefault("rho_updates", ())
         kw.setdefault("polish_rounds", 0)
         return QPSettings(iters=iters, **kw)
+
+    def with_backend(self, backend: str) -> "QPSettings":
+        """A copy on `backend`. The fused kernel takes no start scaling, so moving a
+        warm_scaling setting to "pallas"/"auto" restores OSQP's equilibration (10 steps from the
+        identity), which the kernel does in registers at ~3 % of its arithmetic."""
+        kw = {"backend": backend}
+        if backend != "xla" and self.warm_scaling:
+            kw.update(warm_scaling=False, scaling=10)
+        return dataclasses.replace(self, **kw).validate()
 
     def validate(self) -> "QPSettings":
         def bad(msg):
@@ -188,11 +210,15 @@ class QPWarmStart:
 
     (z, y) start the condensed iteration, x (optional) is the initial proximal centre of
     OSQP's σ-term, ρ (optional) replaces settings.rho. A QPSolution works as a warm start
-    too (it has the same fields)."""
+    too (it has the same fields). scale_d (..., n), scale_e (..., m), scale_c (...): an
+    equilibration to start from (used only with QPSettings.warm_scaling)."""
     x: Any = None
     z: Any = None
     y: Any = None
     rho: Any = None
+    scale_d: Any = None
+    scale_e: Any = None
+    scale_c: Any = None
 
 
 @struct.dataclass
@@ -211,6 +237,10 @@ class QPSolution:
                      it may still be inaccurate: see `converged`)
     converged (...)  bool: ok and OSQP's termination test at eps_abs / eps_rel passes
     iters (...)      int32: ADMM iterations run (== settings.iters)
+    scale_d (..., n), scale_e (..., m), scale_c (...)
+                     the equilibration used (P̄ = c·D P D, Ā = E A D); the next solve of a similar
+                     QP can start from it (QPSettings.warm_scaling). Ones on the fused kernel,
+                     which does not report it.
     """
     x: jax.Array
     z: jax.Array
@@ -222,6 +252,9 @@ class QPSolution:
     ok: jax.Array
     converged: jax.Array
     iters: jax.Array
+    scale_d: jax.Array
+    scale_e: jax.Array
+    scale_c: jax.Array
 
 
 def _mv(M, v):
@@ -243,17 +276,26 @@ def _limit(v):
     return jnp.where(v < MIN_SCALING, 1.0, jnp.minimum(v, MAX_SCALING))
 
 
-def _ruiz(P, q, A, iters):
+def _ruiz(P, q, A, iters, start=None):
     """Modified Ruiz equilibration of KKT = [[P, A^T], [A, 0]] plus cost scaling (OSQP scale_data).
 
     Returns scaled (P, q, A) and D (B, n), E (B, m), c (B,) with
-    P̄ = c·D P D, q̄ = c·D q, Ā = E A D.
+    P̄ = c·D P D, q̄ = c·D q, Ā = E A D. `start` = (D0, E0, c0): begin from that scaling
+    (applied first; non-finite or non-positive entries count as 1) instead of the identity.
     """
     B, n = q.shape
     m = A.shape[1]
     D = jnp.ones((B, n), q.dtype)
     E = jnp.ones((B, m), q.dtype)
     c = jnp.ones((B,), q.dtype)
+    if start is not None:
+        def pos(v, like):
+            v = jnp.broadcast_to(jnp.asarray(v, q.dtype), like.shape)
+            return jnp.where(jnp.isfinite(v) & (v > 0), v, 1.0)
+        D, E, c = pos(start[0], D), pos(start[1], E), pos(start[2], c)
+        P = P * (c[:, None, None] * D[:, :, None] * D[:, None, :])
+        A = A * (E[:, :, None] * D[:, None, :])
+        q = q * (c[:, None] * D)
 
     def step(_, carry):
         P, q, A, D, E, c = carry
@@ -378,7 +420,7 @@ def _admm_loop(F: _Factor, z, y, rho_vec, l, u, iters, settings, y_prev):
     return jax.lax.fori_loop(0, iters, body, (z, y, y_prev), unroll=min(settings.unroll, iters))
 
 
-def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
+def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=None):
     """The solver on flat batches: P (B,n,n), q (B,n), A (B,m,n), l/u (B,m)."""
     dtype = q.dtype
     big = jnp.asarray(settings.inf_bound, dtype)
@@ -403,7 +445,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
     P0, q0, A0 = P, q, A   # unscaled (sanitised) data for the residuals
 
     # --- scaling ---------------------------------------------------------------------
-    Ps, qs, As, D, E, cs = _ruiz(P, q, A, settings.scaling)
+    Ps, qs, As, D, E, cs = _ruiz(P, q, A, settings.scaling, start=wscale)
     ls = jnp.where(lo_inf, -big, jnp.clip(E * l, -big, big))
     us = jnp.where(hi_inf, big, jnp.clip(E * u, -big, big))
     is_free = lo_inf & hi_inf
@@ -561,7 +603,8 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
     flags = flags | jnp.where(conv, 0, FLAG_NOT_CONVERGED)
     ok = (flags & FLAGS_FAILED) == 0
     return QPSolution(x=x, z=z, y=y, prim_res=prim, dual_res=dual, rho=rho, flags=flags, ok=ok,
-                      converged=ok & conv, iters=jnp.full(q.shape[:1], settings.iters, jnp.int32))
+                      converged=ok & conv, iters=jnp.full(q.shape[:1], settings.iters, jnp.int32),
+                      scale_d=D, scale_e=E, scale_c=cs)
 
 
 def _polish(P, q, A, l, u, is_eq, lower, upper, x, y, delta, refine):
@@ -632,7 +675,7 @@ def _use_fused(settings, dtype) -> bool:
     return why is None and jax.default_backend() == "gpu"     # auto
 
 
-def _solve_fused_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
+def _solve_fused_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=None):
     """The fused-kernel path (qp/fused.py) on flat batches; same inputs and outputs as _solve_flat."""
     from mjx_loco.qp import fused
     B, n = q.shape
@@ -659,11 +702,13 @@ def _solve_fused_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings):
     flags = (flags | jnp.where(conv, 0, FLAG_NOT_CONVERGED)).astype(jnp.int32)
     ok = (flags & FLAGS_FAILED) == 0
     return QPSolution(x=x, z=z, y=y, prim_res=prim, dual_res=dual, rho=col(fused.ST_RHO), flags=flags, ok=ok,
-                      converged=ok & conv, iters=jnp.full((B,), settings.iters, jnp.int32))
+                      converged=ok & conv, iters=jnp.full((B,), settings.iters, jnp.int32),
+                      scale_d=jnp.ones((B, n), dtype), scale_e=jnp.ones((B, m), dtype),
+                      scale_c=jnp.ones((B,), dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, settings):
+def _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, wscale, settings):
     batch = jnp.broadcast_shapes(P.shape[:-2], q.shape[:-1], A.shape[:-2], l.shape[:-1], u.shape[:-1])
     n, m = q.shape[-1], l.shape[-1]
     nb = 1
@@ -680,8 +725,10 @@ def _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, settings):
         wz, wy = flat(wz, (m,)), flat(wy, (m,))
     if wrho is not None:
         wrho = flat(wrho, ())
+    if wscale is not None:
+        wscale = (flat(wscale[0], (n,)), flat(wscale[1], (m,)), flat(wscale[2], ()))
     impl = _solve_fused_flat if _use_fused(settings, args[1].dtype) else _solve_flat
-    sol = impl(*args, wx, wz, wy, wrho, settings)
+    sol = impl(*args, wx, wz, wy, wrho, settings, wscale)
     return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), sol)
 
 
@@ -753,7 +800,7 @@ def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any
     except ValueError:
         raise UsageError(f"solve: batch axes do not broadcast: P {P.shape}, q {q.shape}, A {A.shape}, "
                          f"l {l.shape}, u {u.shape}") from None
-    wx = wz = wy = wrho = None
+    wx = wz = wy = wrho = wscale = None
     if warm is not None:
         if getattr(warm, "z", None) is None or getattr(warm, "y", None) is None:
             raise UsageError("solve: warm start needs z and y (a QPWarmStart(x, z, y) or a QPSolution)")
@@ -767,4 +814,10 @@ def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any
                 raise UsageError(f"solve: warm x {wx.shape} must end in n={n}")
         if getattr(warm, "rho", None) is not None:
             wrho = jnp.asarray(warm.rho, dtype)
-    return _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, settings)
+        sc = tuple(getattr(warm, k, None) for k in ("scale_d", "scale_e", "scale_c"))
+        if settings.warm_scaling and all(v is not None for v in sc):
+            wscale = tuple(jnp.asarray(v, dtype) for v in sc)
+            if wscale[0].shape[-1] != n or wscale[1].shape[-1] != m:
+                raise UsageError(f"solve: warm scale_d {wscale[0].shape} / scale_e {wscale[1].shape} "
+                                 f"must end in n={n} / m={m}")
+    return _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, wscale, settings)

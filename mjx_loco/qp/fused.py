@@ -24,13 +24,17 @@ real entries. (The cost scaling averages over the true n, as the unpadded solver
 
 On a CPU (tests, CI) the same kernel runs through Pallas' interpreter (slow, exact).
 
-Status (session 4): correct in the interpreter against a float64 XLA solve, and its Triton
-module lowers and verifies on the CPU host for the open- and closed-chain sizes
-(tests/test_qp_fused.py). It has NOT yet compiled or run on a GPU: the two device calls that
-reached a GPU found the two lowering traps noted in `_kernel` (both fixed, the second only
-verified by MLIR on the CPU), and the session's device time ran out. So nothing selects it by
-default (`QPSettings.backend` is "xla"); `python -m mjx_loco.bench.qp` on a GPU times it next to
-the XLA program (rows "fused-wK") and `experiments/fused_quick.py` is a one-minute check.
+Status (session 6, H100, jax 0.11.2; docs/bench/h100-s6/): it compiles and runs. On the
+controller's QPs (n 42, m 58, 50 iterations) it runs at 0.88M / 1.03M QPs/s at 4096 / 16384
+(16 warps), against 0.90M / 1.26M for the XLA program with a warm-started scaling in the same
+run, at the same accuracy. By its own operation count that is ~5 T operations/s, a fifteenth of
+the card's float32 rate: each program walks serial loops (42 Cholesky and 42 L⁻¹ steps, 50
+iterations) of whole-tile operations with a cross-warp reduction in each step, so it is bound by
+latency, not arithmetic or bandwidth. In the open-chain env at 4096 envs it made the step 13 %
+faster than XLA with OSQP's scaling (0.449 against 0.394 of bare physics). Not the default
+(`QPSettings.backend` is "xla"): the closed chain (m = 66, padded to 128 rows) is untimed.
+`python -m mjx_loco.bench.qp` times it next to the XLA program (rows "fused-wK");
+`experiments/fused_quick.py` is a one-minute check that needs no wheels.
 """
 from __future__ import annotations
 
@@ -62,6 +66,8 @@ def unsupported_reason(settings, dtype) -> str | None:
         return f"rho_updates={settings.rho_updates!r} (the fused kernel runs the warm setting: rho_updates=())"
     if settings.polish_rounds:
         return f"polish_rounds={settings.polish_rounds!r} (the fused kernel runs the warm setting: polish_rounds=0)"
+    if settings.warm_scaling:
+        return "warm_scaling=True (the fused kernel equilibrates from the identity; QPSettings.with_backend)"
     if jnp.dtype(dtype) != jnp.float32:
         return f"dtype {jnp.dtype(dtype).name} (the fused kernel is float32 only)"
     return None
