@@ -180,7 +180,7 @@ def main(argv=None):
                               episode_length=max(E.EnvConfig().episode_length, a.steps))
     cfg = cfg.with_qp(iters=a.qp_iters, tick_iters=a.qp_tick_iters)
     if a.no_normal_rows:
-        cfg = dataclasses.replace(cfg, tsid=dataclasses.replace(cfg.tsid, normal_rows=False))
+        cfg = cfg.with_tsid(normal_rows=False)
     sc = {k: v for k, v in (("scaling", a.qp_ruiz), ("warm_scaling", None if a.qp_warm_scaling is None
                                                       else bool(a.qp_warm_scaling))) if v is not None}
     if sc:

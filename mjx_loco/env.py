@@ -195,6 +195,11 @@ class EnvConfig:
             tick = dataclasses.replace(qp, iters=tick if isinstance(tick, int) else tick.iters)
         return dataclasses.replace(self, qp=qp, qp_tick=tick)
 
+    def with_tsid(self, **changes) -> "EnvConfig":
+        """A copy with TSIDConfig fields changed (e.g. contact_mode="hard", normal_rows=False);
+        TSIDConfig checks them (UsageError)."""
+        return dataclasses.replace(self, tsid=dataclasses.replace(self.tsid, **changes))
+
     @property
     def policy_dt(self) -> float:
         return self.n_substeps * 0.001   # the model's timestep is checked to be 1 ms

@@ -351,9 +351,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         env_cfg = replace_config(env_cfg, {"closed_chain": args.closed_chain})
     if args.contact_mode is not None:
         check(args.contact_mode in ("hard", "soft"), f"unknown --contact-mode {args.contact_mode!r}; allowed: hard, soft")
-        env_cfg = dataclasses.replace(env_cfg, tsid=dataclasses.replace(env_cfg.tsid, contact_mode=args.contact_mode))
+        env_cfg = env_cfg.with_tsid(contact_mode=args.contact_mode)
     if args.no_normal_rows:
-        env_cfg = dataclasses.replace(env_cfg, tsid=dataclasses.replace(env_cfg.tsid, normal_rows=False))
+        env_cfg = env_cfg.with_tsid(normal_rows=False)
     run = prepare_run_dir(args.run or f"runs/walk-{args.preset}", force=args.force)
     res = run_walk(cfg, env_cfg, PlannerConfig(perceptive=args.perceptive), out_path=Path(run) / "walk.json")
     res["preset"] = args.preset

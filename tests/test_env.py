@@ -267,14 +267,19 @@ def test_with_qp_keeps_the_tick_solve_in_step():
 
 def test_residual_trace_row_groups_cover_the_qp(env):
     """experiments/residual_trace.py splits the QP rows by tsid.build_qp's groups: they must add up to
-    the QP's rows in both contact modes, and the hard mode's 12 contact rows sit after the dynamics."""
+    the QP's rows in both contact modes and without the normal rows, and the hard mode's 12 contact
+    rows sit after the dynamics. (EnvConfig.with_tsid builds the variants and checks them.)"""
     from experiments.residual_trace import TracingController
 
-    for mode in ("soft", "hard"):
-        cfg = dataclasses.replace(env.cfg, tsid=dataclasses.replace(env.cfg.tsid, contact_mode=mode))
+    for mode, normal in (("soft", True), ("hard", True), ("soft", False)):
+        cfg = env.cfg.with_tsid(contact_mode=mode, normal_rows=normal)
+        assert (cfg.tsid.contact_mode, cfg.tsid.normal_rows, cfg.tsid.w_contact) == (mode, normal, env.cfg.tsid.w_contact)
         c = TracingController(cfg, env.m, env.info)
         names = [g for g, _ in c.groups]
         assert sum(r for _, r in c.groups) == c.tm.rows(cfg.tsid)
         assert names[:2] == (["dynamics", "contact"] if mode == "hard" else ["dynamics", "loop"])
-        assert dict(c.groups)["friction"] == 4 * dict(c.groups)["normal"] == 4 * c.tm.n_points
+        assert dict(c.groups)["friction"] == 4 * c.tm.n_points
+        assert dict(c.groups)["normal"] == (c.tm.n_points if normal else 0)
         assert set(c.metrics0()) >= {"trace/friction_tick", "trace/all_rest_max", "qp/prim_res"}
+    with pytest.raises(UsageError, match="contact_mode='firm'"):
+        env.cfg.with_tsid(contact_mode="firm")

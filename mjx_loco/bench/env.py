@@ -674,7 +674,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     base = dataclasses.replace(EnvConfig(), closed_chain=False)
     base = base.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters)
     if args.no_normal_rows:
-        base = dataclasses.replace(base, tsid=dataclasses.replace(base.tsid, normal_rows=False))
+        base = base.with_tsid(normal_rows=False)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     closed = not args.no_closed and (bd > 0)

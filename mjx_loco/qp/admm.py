@@ -158,7 +158,8 @@ class QPSettings:
     def with_backend(self, backend: str) -> "QPSettings":
         """A copy on `backend`. The fused kernel takes no start scaling, so moving a
         warm_scaling setting to "pallas"/"auto" restores OSQP's equilibration (10 steps from the
-        identity), which the kernel does in registers at ~3 % of its arithmetic."""
+        identity), which the kernel does in registers: 13 % of its operation count
+        (bench.qp.fused_floor) and no extra memory traffic."""
         kw = {"backend": backend}
         if backend != "xla" and self.warm_scaling:
             kw.update(warm_scaling=False, scaling=10)

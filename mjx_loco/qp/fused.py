@@ -29,8 +29,8 @@ controller's QPs (n 42, m 58, 50 iterations) it runs at 0.88M / 1.03M QPs/s at 4
 (16 warps), against 0.90M / 1.26M for the XLA program with a warm-started scaling in the same
 run, at the same accuracy. By its own operation count that is ~5 T operations/s, a fifteenth of
 the card's float32 rate: each program walks serial loops (42 Cholesky and 42 L⁻¹ steps, 50
-iterations) of whole-tile operations with a cross-warp reduction in each step, so it is bound by
-latency, not arithmetic or bandwidth. In the open-chain env at 4096 envs it made the step 13 %
+iterations) of whole-tile operations with a cross-warp reduction in each step, so it is most
+likely bound by latency, not arithmetic or bandwidth (a reading of the count, not a profile). In the open-chain env at 4096 envs it made the step 13 %
 faster than XLA with OSQP's scaling (0.449 against 0.394 of bare physics). Not the default
 (`QPSettings.backend` is "xla"): the closed chain (m = 66, padded to 128 rows) is untimed.
 `python -m mjx_loco.bench.qp` times it next to the XLA program (rows "fused-wK");
