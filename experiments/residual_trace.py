@@ -168,7 +168,8 @@ def main(argv=None):
                     help="Ruiz steps per solve (QPSettings.scaling) of the per-ms and tick solves")
     ap.add_argument("--qp-warm-scaling", type=int, default=None, choices=(0, 1),
                     help="1: start each solve's equilibration from the last ms's (QPSettings.warm_scaling)")
-    ap.add_argument("--no-normal-rows", action="store_true", help="TSIDConfig.normal_rows=False")
+    ap.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
+                    help="TSIDConfig.normal_rows (default off)")
     ap.add_argument("--open-chain", action="store_true")
     ap.add_argument("--out", default=None, help="write the statistics as JSON here")
     a = ap.parse_args(argv)
@@ -179,8 +180,8 @@ def main(argv=None):
                                           closed_chain=not a.open_chain),
                               episode_length=max(E.EnvConfig().episode_length, a.steps))
     cfg = cfg.with_qp(iters=a.qp_iters, tick_iters=a.qp_tick_iters)
-    if a.no_normal_rows:
-        cfg = cfg.with_tsid(normal_rows=False)
+    if a.normal_rows is not None:
+        cfg = cfg.with_tsid(normal_rows=a.normal_rows)
     sc = {k: v for k, v in (("scaling", a.qp_ruiz), ("warm_scaling", None if a.qp_warm_scaling is None
                                                       else bool(a.qp_warm_scaling))) if v is not None}
     if sc:

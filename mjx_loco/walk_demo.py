@@ -330,8 +330,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--qp-backend", default=None,
                    help="QP solver of the 1 kHz loop: xla (default) | pallas (the fused kernel, qp/fused.py) | auto")
     p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: soft (default, TSIDConfig) | hard")
-    p.add_argument("--no-normal-rows", action="store_true",
-                   help="drop the TSID's 0 <= f_n <= f_max rows (TSIDConfig.normal_rows=False: 8 fewer QP rows)")
+    p.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
+                   help="the TSID's 0 <= f_n <= f_max rows, 8 QP rows (default: TSIDConfig.normal_rows, off)")
     p.add_argument("--perceptive", action="store_true",
                    help="planner lands at the observed terrain height (raw height map), instead of blind")
     args = p.parse_args(argv)
@@ -352,8 +352,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.contact_mode is not None:
         check(args.contact_mode in ("hard", "soft"), f"unknown --contact-mode {args.contact_mode!r}; allowed: hard, soft")
         env_cfg = env_cfg.with_tsid(contact_mode=args.contact_mode)
-    if args.no_normal_rows:
-        env_cfg = env_cfg.with_tsid(normal_rows=False)
+    if args.normal_rows is not None:
+        env_cfg = env_cfg.with_tsid(normal_rows=args.normal_rows)
     run = prepare_run_dir(args.run or f"runs/walk-{args.preset}", force=args.force)
     res = run_walk(cfg, env_cfg, PlannerConfig(perceptive=args.perceptive), out_path=Path(run) / "walk.json")
     res["preset"] = args.preset

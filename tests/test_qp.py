@@ -307,6 +307,95 @@ def test_infeasible_certificate_and_all_nan(random_batch):
     assert flags[1] & FLAG_NONFINITE_INPUT and not bool(sol.ok[1])
 
 
+def _ruiz_rewriting(P, q, A, iters, start=None):
+    """The equilibration as OSQP's scale_data writes it (and admm._ruiz did until session 7):
+    every step rescales P, A and q in place. The reference for test_ruiz_matches_the_rewriting_loop."""
+    from mjx_loco.qp.admm import _limit
+
+    P, q, A = (np.array(x, np.float64) for x in (P, q, A))
+    B, n = q.shape
+    D, E, c = np.ones((B, n)), np.ones((B, A.shape[1])), np.ones(B)
+    if start is not None:
+        D, E, c = (np.where(np.isfinite(v) & (v > 0), v, 1.0) for v in (np.array(x, np.float64) for x in start))
+        P = P * c[:, None, None] * D[:, :, None] * D[:, None, :]
+        A = A * E[:, :, None] * D[:, None, :]
+        q = q * c[:, None] * D
+    lim = lambda v: np.asarray(_limit(jnp.asarray(v)), np.float64)  # noqa: E731
+    for _ in range(iters):
+        dcol = np.maximum(np.abs(P).max(-2), np.abs(A).max(-2))
+        Dt, Et = 1 / np.sqrt(lim(dcol)), 1 / np.sqrt(lim(np.abs(A).max(-1)))
+        P = P * Dt[:, :, None] * Dt[:, None, :]
+        A = A * Et[:, :, None] * Dt[:, None, :]
+        q = q * Dt
+        D, E = D * Dt, E * Et
+        ct = 1 / lim(np.maximum(lim(np.abs(P).max(-2).mean(-1)), lim(np.abs(q).max(-1))))
+        P, q, c = P * ct[:, None, None], q * ct[:, None], c * ct
+    return P, q, A, D, E, c
+
+
+@pytest.mark.parametrize("iters", [0, 1, 10])
+def test_ruiz_matches_the_rewriting_loop(tsid_batch, iters):
+    """admm._ruiz carries only the scaling vectors (one read of P and A per step, applied once):
+    it must give OSQP's in-place loop's scaling and scaled data, from the identity and from a
+    start scaling (with bad entries, which count as 1), on the TSID-shaped QPs."""
+    from mjx_loco.qp.admm import _ruiz
+
+    b, _ = tsid_batch
+    bb = b.take(np.arange(SMALL))
+    P, q, A = (x.astype(np.float32) for x in (bb.P, bb.q, bb.A))
+    rng = np.random.default_rng(2)
+    start = (rng.uniform(0.1, 3, q.shape), rng.uniform(0.1, 3, bb.l.shape), rng.uniform(0.5, 2, SMALL))
+    start[0][0, 0], start[1][1, 2], start[2][3] = np.nan, -1.0, 0.0
+    for st in (None, start):
+        got = _ruiz(jnp.asarray(P), jnp.asarray(q), jnp.asarray(A), iters,
+                    start=None if st is None else tuple(jnp.asarray(v, jnp.float32) for v in st))
+        want = _ruiz_rewriting(P, q, A, iters, start=st)
+        for name, g, w in zip(("P", "q", "A", "D", "E", "c"), got, want):
+            g = np.asarray(g, np.float64)
+            np.testing.assert_allclose(g, w, rtol=2e-5, atol=1e-6 * np.abs(w).max(), err_msg=f"{name}, iters={iters}")
+        if iters == 10 and st is None:   # the equilibration did something
+            assert np.abs(np.log(np.asarray(got[3]))).max() > 0.5
+
+
+def test_tri_inv_blocked_is_the_inverse():
+    """admm.tri_inv_blocked (QPSettings.triangular="blocked"): for sizes that split unevenly and
+    hit the leaf size, on Cholesky factors of matrices with cond up to 1e6 (the solver's float32
+    cap), L⁻¹L = I to float32 accuracy, and it agrees with solve_triangular within the same."""
+    import jax
+    from mjx_loco.qp.admm import tri_inv_blocked
+
+    rng = np.random.default_rng(5)
+    for k in (1, 7, 8, 9, 30, 50):
+        Q, _ = np.linalg.qr(rng.normal(size=(4, k, k)))
+        ev = np.logspace(0, -6, k)                                   # cond(K) = 1e6 (1 for k = 1)
+        K = np.einsum("bij,j,bkj->bik", Q, ev, Q) + 1e-12 * np.eye(k)
+        L64 = np.linalg.cholesky(K)
+        L = jnp.asarray(L64, jnp.float32)
+        X = np.asarray(tri_inv_blocked(L), np.float64)
+        assert np.allclose(np.triu(X, 1), 0.0)                       # lower triangular
+        X_ref = np.linalg.inv(L64)
+        X_trsm = np.asarray(jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(jnp.eye(k), L.shape), lower=True))
+        scale = np.abs(X_ref).max()
+        e_blk, e_trsm = np.abs(X - X_ref).max() / scale, np.abs(X_trsm - X_ref).max() / scale
+        # float32 error of a triangular inverse grows with cond(L) = 1e3 here: both methods alike
+        assert e_blk <= 10 * max(e_trsm, 1e-6), (k, e_blk, e_trsm)
+        assert e_blk < 1e-2, (k, e_blk)
+
+
+def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default):
+    """The whole solve with QPSettings(triangular="blocked") gives the default (trsm) solve's
+    answer: the same iterates up to float32 rounding, so the same accuracy against OSQP."""
+    b, r = tsid_batch
+    blk = solve(*b.as_f32().arrays, QPSettings(triangular="blocked"))
+    e_blk, e_trsm = ref.rel_err(blk.x, r.x), ref.rel_err(tsid_default.x, r.x)
+    assert np.isfinite(np.asarray(blk.x)).all()
+    assert np.median(e_blk) <= 1e-3 and np.percentile(e_blk, 99) <= 1e-2
+    assert np.median(e_blk) <= 2 * np.median(e_trsm) + 1e-6
+    assert (np.asarray(blk.flags) & FLAGS_FAILED == 0).all()
+    with pytest.raises(UsageError, match="QPSettings.triangular='lu'; allowed: trsm, blocked"):
+        QPSettings(triangular="lu").validate()
+
+
 def test_bad_settings_and_shapes_raise():
     with pytest.raises(UsageError):
         QPSettings(iters=-1).validate()
@@ -372,3 +461,18 @@ def test_ill_conditioned_infeasible_qp_stays_bounded():
     F0 = admm._factor(Ps, qs, jnp.zeros_like(qs), As, rv, WARM.sigma, 1e30)   # guard off: the bug
     M0 = r[:, None] * np.asarray(F0.S[0], np.float64) * r[None, :]
     assert np.linalg.eigvalsh(0.5 * (M0 + M0.T)).max() > 1.25
+
+
+def test_setup_breakdown_probe_runs(tmp_path):
+    """experiments/setup_breakdown.py (the GPU probe of the warm solve's setup) runs end to end on
+    a tiny batch and its two triangular inverses agree."""
+    import json
+    from experiments import setup_breakdown
+
+    out = tmp_path / "s.json"
+    setup_breakdown.main(["--batch", "8", "--n", "10", "--m", "12", "--iters", "2", "--reps", "1", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert {"ruiz_10", "ruiz_10_rewriting_loop", "trsm_[At,I]", "whole_warm_2_blocked"} <= set(res["rows"])
+    acc = res["accuracy"]
+    assert acc["trsm_LinvL_minus_I"] < 1e-4 and acc["blocked_LinvL_minus_I"] < 1e-4
+    assert acc["max_abs_diff_LinvAt"] <= 1e-4 * max(1.0, acc["max_abs_LinvAt"])

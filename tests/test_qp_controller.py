@@ -17,31 +17,54 @@ def batch():
     return b, ref.osqp_solve(*b.arrays, eps=1e-9)
 
 
-def test_controller_qp_shapes_and_stances(batch):
-    b, _ = batch
-    tm, cfg = context().tm, TSIDConfig()
+def _check_shapes_and_stances(b, cfg):
+    tm = context().tm
     n, m = tm.n_x, tm.rows(cfg)
-    assert (n, m) == (42, 70 if cfg.contact_mode == "hard" else 58)
+    per_point = 5 if cfg.normal_rows else 4
+    assert (n, m) == (42, (70 if cfg.contact_mode == "hard" else 58) - (0 if cfg.normal_rows else 8))
+    assert m == 6 + (12 if cfg.contact_mode == "hard" else 0) + per_point * tm.n_points + tm.info.nu
     assert b.P.shape == (NB, n, n) and b.q.shape == (NB, n) and b.A.shape == (NB, m, n)
     assert b.l.shape == b.u.shape == (NB, m)
     assert all(a.dtype == np.float64 for a in b.arrays)
     assert np.isfinite(b.P).all() and np.isfinite(b.q).all() and np.isfinite(b.A).all()
-    # only the friction-pyramid lower bounds are infinite (-inf, as build_qp gives them)
     assert not np.isnan(b.l).any() and not np.isnan(b.u).any() and np.isfinite(b.u).all()
-    assert (np.isinf(b.l).sum(1) == 4 * tm.n_points).all() and (b.l[np.isinf(b.l)] < 0).all()
-    assert np.all(b.l <= b.u)
-    # double, left and right single support all present; swing-foot points get f_n <= 0
+    assert (b.l[np.isinf(b.l)] < 0).all() and np.all(b.l <= b.u)
+    # double, left and right single support all present
     assert set(b.variant) == {tsid_like.VARIANTS.index(v) for v in ("double", "single_left", "single_right")}
-    nu = tm.info.nu
-    fn_u = b.u[:, m - nu - tm.n_points:m - nu]            # normal-force rows (before the torque rows)
-    per_foot = tm.n_points // 2
+    nu, P = tm.info.nu, tm.n_points
+    per_foot = P // 2
+    top = m - nu - (P if cfg.normal_rows else 0)          # the rows before: ..., pyramid (4 per point)
+    pyr_l, pyr_u = b.l[:, top - 4 * P:top], b.u[:, top - 4 * P:top]
+    assert (pyr_u == 0).all()
     for i, v in enumerate(b.variant):
         st = np.repeat(STANCE_OF[tsid_like.VARIANTS[v]], per_foot)
-        np.testing.assert_allclose(fn_u[i], st * cfg.f_max / cfg.force_scale, rtol=1e-6)
+        if cfg.normal_rows:
+            # only the pyramid's lower bounds are infinite; swing-foot points get f_n <= 0
+            assert np.isinf(pyr_l[i]).all() and np.isinf(b.l[i]).sum() == 4 * P
+            np.testing.assert_allclose(b.u[i, top:m - nu], st * cfg.f_max / cfg.force_scale, rtol=1e-6)
+        else:
+            # stance points: (+-t - mu n).f <= 0; swing points: the four sides at equality 0 (f = 0)
+            st4 = np.repeat(st, 4) > 0
+            assert np.isinf(pyr_l[i][st4]).all() and (pyr_l[i][~st4] == 0).all()
+            assert np.isinf(b.l[i]).sum() == st4.sum()
+
+
+def test_controller_qp_shapes_and_stances(batch):
+    b, _ = batch
+    cfg = TSIDConfig()
+    assert not cfg.normal_rows                           # the default since session 7
+    _check_shapes_and_stances(b, cfg)
     # same seed, same QPs
     b2 = controller_batch(NB, seed=0)
     for x, y in zip(b.arrays, b2.arrays):
         np.testing.assert_array_equal(x, y)
+
+
+def test_controller_qp_shapes_with_normal_rows():
+    cfg = TSIDConfig(normal_rows=True)
+    b = controller_batch(NB, seed=0, cfg=cfg)
+    _check_shapes_and_stances(b, cfg)
+    assert ref.osqp_solve(*b.arrays, eps=1e-9).solved.all()
 
 
 def test_controller_qps_feasible_for_osqp(batch):

@@ -301,8 +301,9 @@ def test_normal_rows_off_is_the_qp_without_f_max(setup):
     import dataclasses
 
     S = setup
-    base = T.TSIDConfig()
-    off = dataclasses.replace(base, normal_rows=False)
+    off = T.TSIDConfig()
+    assert not off.normal_rows                           # the default since session 7
+    base = dataclasses.replace(off, normal_rows=True)
     assert S.tm.rows(off) == S.tm.rows(base) - S.tm.n_points
 
     def builder(cfg):
@@ -342,7 +343,8 @@ def test_normal_rows_off_is_the_qp_without_f_max(setup):
             assert np.abs(f_off[swing]).max() < 1e-6
     assert not all(f_max_active)     # the equal-cost branch ran
     with pytest.raises(UsageError, match="normal_rows=False needs f_min=0"):
-        T.TSIDConfig(normal_rows=False, f_min=5.0)
+        T.TSIDConfig(f_min=5.0)
+    assert T.TSIDConfig(normal_rows=True, f_min=5.0).f_min == 5.0
 
 
 def test_soft_contact_mode(setup):

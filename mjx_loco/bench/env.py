@@ -654,8 +654,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--qp-backend", default=None, choices=("xla", "pallas", "auto"),
                     help="QPSettings.backend of the per-ms solve (default: the controller's, auto = the fused "
                          "Pallas kernel on a GPU)")
-    ap.add_argument("--no-normal-rows", action="store_true",
-                    help="TSIDConfig(normal_rows=False): drop the 8 normal-force rows of the QP")
+    ap.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
+                    help="the TSID's 8 normal-force rows 0 <= f_n <= f_max (default: TSIDConfig.normal_rows, off)")
     ap.add_argument("--out", default="runs/bench-env")
     args = ap.parse_args(argv)
     q = args.quick
@@ -673,8 +673,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     # the third session) is the comparison group at --breakdown-envs, as the 30 % rule needs
     base = dataclasses.replace(EnvConfig(), closed_chain=False)
     base = base.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters)
-    if args.no_normal_rows:
-        base = base.with_tsid(normal_rows=False)
+    if args.normal_rows is not None:
+        base = base.with_tsid(normal_rows=args.normal_rows)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     closed = not args.no_closed and (bd > 0)

@@ -9,9 +9,10 @@ QPs: `--pool` unique QPs, tiled to each batch size (the GPU work does not depend
 repeat; accuracy is measured on the unique pool). `--source`:
   controller  the TSID controller's own QPs, mjx_loco.qp.controller_qps.controller_batch
               (mjx_loco.control.tsid.build_qp at random states near the crouch, double / left /
-              right single support; open chain, TSIDConfig() defaults: n = 42 and m = 58 with
-              the soft stance rows, m = 70 with contact_mode 'hard';
-              --closed-chain for the closed-chain robot). The default when mujoco-mjx imports.
+              right single support; open chain, TSIDConfig() defaults: n = 42 and m = 50 with
+              the soft stance rows and no normal-force rows, +8 with --normal-rows, +12 with
+              contact_mode 'hard'; --closed-chain for the closed-chain robot: n = 50, m = 58).
+              The default when mujoco-mjx imports.
   tsid_like   the stand-in of mjx_loco.qp.tsid_like.generate (MuJoCo C quantities of a 12-joint
               biped; n = 30, m = 50, or m = 68 with --accel-box). The default without mujoco-mjx.
 The OSQP baseline, the OSQP reference and the accuracy columns use the same pool.
@@ -28,8 +29,8 @@ against OSQP at eps 1e-9, the number of non-finite entries and the flag counts.
 OSQP (C, one CPU core, default eps 1e-3, cold) is timed on `--osqp-n` QPs of the same pool.
 The "warm" rows run the XLA program (QPSettings.backend='xla'); with --warm-backends
 xla,pallas (the default on a GPU) "fused-wK" rows run the same settings as one fused Pallas
-kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps), which is what
-the controller runs on a GPU (its backend is 'auto').
+kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps); the controller
+runs the XLA program unless its backend is set (EnvConfig.with_qp(backend=...)).
 
 The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
 few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the
@@ -72,8 +73,8 @@ def _parse(argv):
                    help="QPs: the controller's own (tsid.build_qp) or tsid_like's stand-in "
                         "(default: controller when mujoco-mjx imports, else tsid_like)")
     p.add_argument("--closed-chain", action="store_true", help="--source controller: the closed-chain robot")
-    p.add_argument("--no-normal-rows", action="store_true",
-                   help="--source controller: TSIDConfig(normal_rows=False), 8 fewer rows")
+    p.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
+                   help="--source controller: TSIDConfig.normal_rows, the 8 normal-force rows (default off)")
     p.add_argument("--pool", type=int, default=None, help="unique QPs generated (default 1024)")
     p.add_argument("--osqp-n", type=int, default=None, help="QPs timed with OSQP (default 500)")
     p.add_argument("--reps", type=int, default=None, help="timed calls per setting (default 5)")
@@ -88,6 +89,8 @@ def _parse(argv):
     p.add_argument("--matvec", default=None, choices=("einsum", "reduce"),
                    help="QPSettings.matvec for both settings (speed only; default: the settings' own)")
     p.add_argument("--unroll", type=int, default=None, help="QPSettings.unroll for both settings (speed only)")
+    p.add_argument("--triangular", default=None, choices=("trsm", "blocked"),
+                   help="QPSettings.triangular for the XLA rows (speed only; default: the settings' own, trsm)")
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
@@ -130,7 +133,8 @@ def _parse(argv):
     check(not (a.accel_box and a.source == "controller"),
           "--accel-box: only with --source tsid_like (the controller's QP has no such rows)")
     check(not (a.closed_chain and a.source == "tsid_like"), "--closed-chain: only with --source controller")
-    check(not (a.no_normal_rows and a.source == "tsid_like"), "--no-normal-rows: only with --source controller")
+    check(not (a.normal_rows is not None and a.source == "tsid_like"),
+          "--normal-rows/--no-normal-rows: only with --source controller")
     return a
 
 
@@ -143,7 +147,7 @@ def _have_mjx() -> bool:
 
 
 def make_pool(source: str, n: int, seed: int, accel_box: bool = False, closed_chain: bool = False,
-              normal_rows: bool = True):
+              normal_rows: bool | None = None):
     """`n` QPs (tsid_like.QPBatch, float64) from `source`, and a one-line description of them."""
     if source == "controller":
         if not _have_mjx():
@@ -152,10 +156,10 @@ def make_pool(source: str, n: int, seed: int, accel_box: bool = False, closed_ch
         from mjx_loco.qp import controller_qps
 
         chain = "closed" if closed_chain else "open"
-        cfg = TSIDConfig(normal_rows=normal_rows)
+        cfg = TSIDConfig() if normal_rows is None else TSIDConfig(normal_rows=normal_rows)
         return (controller_qps.controller_batch(n, seed=seed, closed_chain=closed_chain, cfg=cfg),
                 f"mjx_loco.qp.controller_qps.controller_batch ({chain} chain, TSIDConfig() defaults"
-                + ("" if normal_rows else " but normal_rows=False") + ")")
+                + ("" if normal_rows is None else f" but normal_rows={normal_rows}") + ")")
     from mjx_loco.qp import tsid_like
 
     return (tsid_like.generate(n, seed=seed, accel_box=accel_box),
@@ -294,7 +298,8 @@ def _main(argv: Sequence[str] | None = None) -> None:
     # (with_backend: the kernel takes no start scaling, so it equilibrates from the identity)
     fused_s = {f"fused-w{w}": dataclasses.replace(warm_s.with_backend("pallas"), pallas_warps=w)
                for w in a.pallas_warps} if "pallas" in a.warm_backends else {}
-    speed = {k: v for k, v in (("matvec", a.matvec), ("unroll", a.unroll)) if v is not None}
+    speed = {k: v for k, v in (("matvec", a.matvec), ("unroll", a.unroll), ("triangular", a.triangular))
+             if v is not None}
     if speed:
         cold_s = dataclasses.replace(cold_s, **speed).validate()
         warm_s = dataclasses.replace(warm_s, **speed).validate()
@@ -316,7 +321,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
         raise UsageError(f"the QP bench needs mujoco and osqp ({e}); install them (pip install mujoco osqp)") from None
     t0 = time.perf_counter()
     pool, pool_desc = make_pool(a.source, a.pool, a.seed, accel_box=a.accel_box, closed_chain=a.closed_chain,
-                                normal_rows=not a.no_normal_rows)
+                                normal_rows=a.normal_rows)
     prev = perturb(pool, a.perturb, a.seed + 1)
     t_gen = time.perf_counter() - t0
     n, m = pool.q.shape[1], pool.l.shape[1]

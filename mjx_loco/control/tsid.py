@@ -14,7 +14,7 @@ QP (eq. (7)) over x = [qdd (nv), f_c (3 per contact point, 4 points per foot), l
          loop closure                             (2 rows per planar connect, 3 otherwise)  [eq.]
          friction pyramid, 4 sides per point, in the foot frame                             [ineq.]
          0 <= f_n <= f_max (f_n = 0 on a swing foot: static shapes, no branching)          [ineq.]
-                                                  (optional: TSIDConfig.normal_rows)
+                                  (only with TSIDConfig.normal_rows=True; off by default)
          |tau| <= tau_max, tau = S_a (M qdd + h - J_c^T f_c - N^T lambda)                  [ineq.]
 Task accelerations are the PD law of eq. (8): A_i = A_i* + Kp log(X_m^T X*) + Kd (V* - V_m).
 
@@ -95,11 +95,17 @@ class TSIDConfig:
     mu: float = 0.6             # friction coefficient of the pyramid (MuJoCo floor: 1.0)
     f_max: float = 600.0        # N per contact point (normal)
     f_min: float = 0.0          # N per stance contact point (normal)
-    # The 0 <= f_n <= f_max rows, one per contact point (8). False drops them: with f_min = 0 the
-    # pyramid already implies f_n >= 0 (add its +t and -t rows), a swing foot's four pyramid rows
-    # become equalities (l = u = 0, which forces f = 0), and f_max is not enforced. m 58 -> 50 on
-    # the open chain and 66 -> 58 on the closed one, whose fused-kernel tile then is 64 rows, not 128.
-    normal_rows: bool = True
+    # The 0 <= f_n <= f_max rows, one per contact point (8). False (the default) drops them: with
+    # f_min = 0 the pyramid already implies f_n >= 0 (add its +t and -t rows), a swing foot's four
+    # pyramid rows become equalities (l = u = 0, which forces f = 0), and f_max is not enforced.
+    # m 58 -> 50 on the open chain and 66 -> 58 on the closed one (fused-kernel tile 64 rows, not
+    # 128). Why off by default (session 7, H200, docs/results/walk_full_nonormal_h200.json and
+    # docs/bench/h200-s7/): 1024 flat envs walk as well (99.7 % success, 0.525 m/s), the mean
+    # closed-loop primal residual falls 7.6e-4 -> 3.1e-4 (the 7.6e-4 is the H100 run of session 6),
+    # and in bench.env at 4096 envs, same card and call chain, the QP takes 101 ms instead of 115 ms
+    # per policy step (ratio to bare physics 0.435 against 0.408). True restores the f_max bound
+    # (and allows f_min > 0).
+    normal_rows: bool = False
     kd_contact: float = 0.0     # stance-foot velocity damping in the contact rows (1/s)
     # "hard": the stance-foot acceleration rows are equality constraints (paper III-E).
     # "soft": the same rows enter the cost with weight w_contact instead (= a hard constraint
@@ -107,7 +113,8 @@ class TSIDConfig:
     # primal infeasible whenever holding the stance foot needs more than the torque limits
     # (on hills, 209 of 300 consecutive closed-loop QPs of one env were, per OSQP), and an
     # infeasible QP gives no useful torques. Soft rows keep every QP feasible (the dynamics,
-    # cone and torque rows are always jointly feasible: qdd is free) and drop 12 rows (m 70 -> 58).
+    # cone and torque rows are always jointly feasible: qdd is free) and drop 12 rows (m 70 -> 58
+    # with the normal rows, 62 -> 50 without).
     # Measured on an H100 (docs/results/walk_full_*_h100.json, 1024 flat envs, 9 s, 0.5 m/s):
     # soft 99.9 % success, mean closed-loop primal residual 1.0e-3 (max 6.8); hard 99.0 %, 1.1e-2
     # (max 157). On random feasible states the two give torques within 0.05 Nm (tests/test_tsid.py).
@@ -137,7 +144,7 @@ class TSIDConfig:
             raise UsageError(f"TSIDConfig.contact_mode={self.contact_mode!r}; allowed: soft, hard")
         if not self.normal_rows and self.f_min != 0:
             raise UsageError(f"TSIDConfig.normal_rows=False needs f_min=0 (the pyramid implies f_n >= 0), "
-                             f"got f_min={self.f_min!r}")
+                             f"got f_min={self.f_min!r}; set normal_rows=True to bound f_n from below")
 
 
 @struct.dataclass

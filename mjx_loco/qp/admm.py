@@ -83,6 +83,7 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 
 # QPSettings.backend values: XLA ops, the fused Pallas kernel (qp/fused.py), or pallas on a GPU when allowed
 BACKENDS = ("xla", "pallas", "auto")
+TRIANGULAR = ("trsm", "blocked")   # QPSettings.triangular
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -132,12 +133,21 @@ class QPSettings:
     prox_every: int = 25             # refresh the proximal centre every k iterations (0 = only at ρ updates)
     unroll: int = 1                  # lax.fori_loop unroll factor (speed only)
     matvec: str = "einsum"           # "einsum" (batched dot) or "reduce" (multiply + sum); speed only
+    # How _factor gets L⁻¹ and L⁻¹Aᵀ from L = chol(K): "trsm" (one batched triangular solve for
+    # [Aᵀ, I], jax.scipy.linalg.solve_triangular) or "blocked" (L⁻¹ by recursive 2×2 blocking with
+    # batched matmuls, `tri_inv_blocked`, then L⁻¹Aᵀ as one matmul). Same algebra; the same cold
+    # accuracy in the tests. Experimental: on the CPU (session 7, BENCHMARKS.md) it was slower and
+    # left more warm solves unconverged (426 against 356 of 1024); it exists to be timed on a GPU
+    # (experiments/setup_breakdown.py), where it has not run yet.
+    triangular: str = "trsm"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
     # The default is "xla" (the controller's too). On an H100 in session 6 the kernel ran the
-    # open-chain env 13 % faster than XLA with the same residuals, but it has not been timed on
-    # the closed chain (the env default: m = 66 pads to 128 rows) nor run through a whole walk.
+    # open-chain env 13 % faster than XLA with the same residuals; on an H200 in session 7, without
+    # the normal rows, it tied on the open chain and ran the closed chain (the env default, m = 58)
+    # 7 % faster, with twice XLA's median closed-loop residual (BENCHMARKS.md). No whole walk has
+    # run on it.
     backend: str = "xla"
     # Triton warps per program of the fused kernel (speed only). 16: on an H100, 16384 random
     # n 42 / m 58 QPs at 50 iterations ran at 0.31M, 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32
@@ -193,6 +203,8 @@ class QPSettings:
             bad(f"QPSettings.prox_every={self.prox_every!r}; must be an int >= 0")
         if not (isinstance(self.unroll, int) and self.unroll >= 1):
             bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
+        if self.triangular not in TRIANGULAR:
+            bad(f"QPSettings.triangular={self.triangular!r}; allowed: {', '.join(TRIANGULAR)}")
         if self.backend not in BACKENDS:
             bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
@@ -283,6 +295,14 @@ def _ruiz(P, q, A, iters, start=None):
     Returns scaled (P, q, A) and D (B, n), E (B, m), c (B,) with
     P̄ = c·D P D, q̄ = c·D q, Ā = E A D. `start` = (D0, E0, c0): begin from that scaling
     (applied first; non-finite or non-positive entries count as 1) instead of the identity.
+
+    The loop carries only the scaling vectors and the norms, not scaled copies of P and A:
+    every norm it needs is one of the original matrices' with the current D, E folded in
+    (colmax|c D P D| = c·D·colmax(D|P|), and the norms that end one step's cost scaling are the
+    next step's column and row norms). So each step is one read of P and A and no write, and
+    the scaling is applied once at the end, where OSQP's loop (as this one did until session 7)
+    rewrites both every step: a step was ~3 passes over P and A, now 1 (same scaling, up to
+    rounding: tests/test_qp.py compares the two).
     """
     B, n = q.shape
     m = A.shape[1]
@@ -294,32 +314,36 @@ def _ruiz(P, q, A, iters, start=None):
             v = jnp.broadcast_to(jnp.asarray(v, q.dtype), like.shape)
             return jnp.where(jnp.isfinite(v) & (v > 0), v, 1.0)
         D, E, c = pos(start[0], D), pos(start[1], E), pos(start[2], c)
-        P = P * (c[:, None, None] * D[:, :, None] * D[:, None, :])
-        A = A * (E[:, :, None] * D[:, None, :])
-        q = q * (c[:, None] * D)
 
-    def step(_, carry):
-        P, q, A, D, E, c = carry
-        # ∞-norms of the KKT columns: first n are [P; A] columns, last m are A rows.
-        dcol = jnp.maximum(_amax(P, -2), _amax(A, -2))
-        erow = _amax(A, -1)
-        Dt = 1.0 / jnp.sqrt(_limit(dcol))
-        Et = 1.0 / jnp.sqrt(_limit(erow))
-        P = P * Dt[:, :, None] * Dt[:, None, :]
-        A = A * Et[:, :, None] * Dt[:, None, :]
-        q = q * Dt
-        D, E = D * Dt, E * Et
-        # cost scaling: 1 / max(mean col-norm of P, ||q||_inf)
-        ct = jnp.maximum(_limit(jnp.mean(_amax(P, -2), axis=-1)), _limit(_amax(q)))
-        ct = 1.0 / _limit(ct)
-        P = P * ct[:, None, None]
-        q = q * ct[:, None]
-        return P, q, A, D, E, c * ct
+    def apply(D, E, c):
+        return (P * (c[:, None, None] * D[:, :, None] * D[:, None, :]), q * (c[:, None] * D),
+                A * (E[:, :, None] * D[:, None, :]), D, E, c)
 
     if iters == 0:
-        return P, q, A, D, E, c
+        return apply(D, E, c) if start is not None else (P, q, A, D, E, c)
+    absP, absA = jnp.abs(P), jnp.abs(A)
+
+    def norms(D, E):
+        # ∞-norms of the columns of D|P|D (c left out) and E|A|D, and of the rows of E|A|D
+        pc = D * jnp.max(absP * D[:, :, None], axis=-2)
+        ac = D * jnp.max(absA * E[:, :, None], axis=-2)
+        ar = E * jnp.max(absA * D[:, None, :], axis=-1)
+        return pc, ac, ar
+
+    def step(_, carry):
+        D, E, c, pc, ac, ar = carry
+        # KKT column norms: the first n are the [P̄; Ā] columns, the last m the Ā rows
+        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(c[:, None] * pc, ac)))
+        Et = 1.0 / jnp.sqrt(_limit(ar))
+        D, E = D * Dt, E * Et
+        pc, ac, ar = norms(D, E)
+        # cost scaling: 1 / max(mean col-norm of P̄, ||q̄||_inf), on the newly scaled data
+        ct = jnp.maximum(_limit(c * jnp.mean(pc, axis=-1)), _limit(c * _amax(q * D)))
+        return D, E, c / _limit(ct), pc, ac, ar
+
     # a loop, not unrolled: keeps the compiled program (and compile time) small
-    return jax.lax.fori_loop(0, iters, step, (P, q, A, D, E, c))
+    D, E, c, *_ = jax.lax.fori_loop(0, iters, step, (D, E, c) + norms(D, E))
+    return apply(D, E, c)
 
 
 class _Factor(struct.PyTreeNode):
@@ -332,7 +356,32 @@ class _Factor(struct.PyTreeNode):
     bad: jax.Array    # (B,)       factorisation failed
 
 
-def _factor(P, q, xc, A, rho_vec, sigma, max_cond):
+def tri_inv_blocked(L, leaf: int = 8):
+    """Inverse of a batch of lower-triangular matrices L (B, k, k), any k, by recursive 2×2
+    blocking: [[L11, 0], [L21, L22]]⁻¹ = [[X11, 0], [-X22 L21 X11, X22]] with Xii = Lii⁻¹, down
+    to leaves of at most `leaf` rows solved by unrolled forward substitution. Everything above
+    the leaves is batched matmuls (HIGHEST precision: TF32 would wreck it), which a GPU may run
+    better than a batched triangular solve of tiny systems (not yet measured). Blocked triangular
+    inversion has the forward-substitution error bound up to a constant (Du Croz & Higham 1992)."""
+    k = L.shape[-1]
+    if k <= leaf:
+        eye = jnp.eye(k, dtype=L.dtype)
+        rows = []
+        for i in range(k):
+            acc = jnp.broadcast_to(eye[i], L.shape[:-2] + (k,))
+            for j in range(i):
+                acc = acc - L[..., i, j, None] * rows[j]
+            rows.append(acc / L[..., i, i, None])
+        return jnp.stack(rows, axis=-2)
+    h = k // 2
+    X11 = tri_inv_blocked(L[..., :h, :h], leaf)
+    X22 = tri_inv_blocked(L[..., h:, h:], leaf)
+    X21 = -jnp.einsum("...ij,...jk,...kl->...il", X22, L[..., h:, :h], X11, precision=HIGHEST)
+    top = jnp.concatenate([X11, jnp.zeros(L.shape[:-2] + (h, k - h), L.dtype)], axis=-1)
+    return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
+
+
+def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -362,9 +411,13 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond):
     # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
     # on the GPU than batched trsm of vectors, and each trsm costs ~1 s of CPU compile time).
     m = A.shape[-2]
-    rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
-    W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
-    Bt, Linv = W[..., :m], W[..., m:]
+    if triangular == "blocked":
+        Linv = tri_inv_blocked(L)
+        Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
+    else:
+        rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
+        W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
+        Bt, Linv = W[..., :m], W[..., m:]
     b = _mv(Linv, q - sig[:, None] * xc)
     S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
     cvec = -_mtv(Bt, b)
@@ -483,7 +536,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             segs.append((start == 0 and bool(segs), min(seg, n_it - start)))
     y_prev = y
     rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype))
+    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -492,7 +545,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype))
+            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):

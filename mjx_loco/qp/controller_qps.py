@@ -7,7 +7,7 @@
 Unlike mjx_loco.qp.tsid_like (a 30-variable stand-in written from MuJoCo C quantities), these
 are exactly the QPs the 1 kHz loop solves (paper section III-E, eq. (7)): x = [qdd (nv), 3 forces
 per contact point (4 points per foot), loop forces], rows per TSIDModel.rows(cfg). Open chain with TSIDConfig()'s
-soft stance rows: n = 42, m = 58 (hard rows: m = 70; normal_rows=False: 8 fewer).
+soft stance rows and no normal-force rows: n = 42, m = 50 (normal_rows=True: m = 58; hard rows: 12 more).
 
 States (`random_state`, the same recipe as tests/test_tsid.py `Setup.random_state`): the crouch
 keyframe lowered 2 mm into the floor, leg joints + N(0, 0.05) rad, qvel ~ N(0, 0.3) (loops closed
@@ -129,7 +129,7 @@ def controller_batch(n_qps: int, seed: int = 0, closed_chain: bool = False,
 
     stance_mix: True (double, left, right single support in equal numbers, shuffled), False (all
     double support), or variant names ("double", "single_left", "single_right", "flight") to
-    cycle through. cfg: TSIDConfig (default TSIDConfig(): soft stance rows, n 42, m 58 on the open chain).
+    cycle through. cfg: TSIDConfig (default TSIDConfig(): soft stance rows, no normal rows, n 42, m 50 on the open chain).
     """
     import jax
     import jax.numpy as jnp

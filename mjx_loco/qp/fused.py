@@ -31,8 +31,12 @@ run, at the same accuracy. By its own operation count that is ~5 T operations/s,
 the card's float32 rate: each program walks serial loops (42 Cholesky and 42 L⁻¹ steps, 50
 iterations) of whole-tile operations with a cross-warp reduction in each step, so it is most
 likely bound by latency, not arithmetic or bandwidth (a reading of the count, not a profile). In the open-chain env at 4096 envs it made the step 13 %
-faster than XLA with OSQP's scaling (0.449 against 0.394 of bare physics). Not the default
-(`QPSettings.backend` is "xla"): the closed chain (m = 66, padded to 128 rows) is untimed.
+faster than XLA with OSQP's scaling (0.449 against 0.394 of bare physics). Session 7 (H200,
+docs/bench/h200-s7/, no normal rows): closed-chain QPs (n 50, m 58) at 1.04M QPs/s against XLA's
+1.00M at 16384; with 1 iteration instead of 50 it still runs at only 1.20M, so 87 % of its time is
+the setup (Ruiz, Cholesky, L⁻¹, S), the serial loops above. In the closed-chain env at 4096 envs it
+is 7 % faster than XLA, with twice XLA's median closed-loop residual. Not the default
+(`QPSettings.backend` is "xla"): no whole walk has run on it.
 `python -m mjx_loco.bench.qp` times it next to the XLA program (rows "fused-wK");
 `experiments/fused_quick.py` is a one-minute check that needs no wheels.
 """
