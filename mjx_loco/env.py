@@ -196,7 +196,7 @@ class EnvConfig:
         return dataclasses.replace(self, qp=qp, qp_tick=tick)
 
     def with_tsid(self, **changes) -> "EnvConfig":
-        """A copy with TSIDConfig fields changed (e.g. contact_mode="hard", normal_rows=False);
+        """A copy with TSIDConfig fields changed (e.g. contact_mode="hard", normal_rows=True);
         TSIDConfig checks them (UsageError)."""
         return dataclasses.replace(self, tsid=dataclasses.replace(self.tsid, **changes))
 

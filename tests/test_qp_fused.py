@@ -78,9 +78,12 @@ def test_fused_matches_xla_on_random_qps(n, m):
 
 
 def test_fused_matches_xla_on_controller_qps_warm():
-    """The TSID controller's own QPs, warm-started from a perturbed solution (one closed-loop ms)."""
+    """The TSID controller's own QPs, warm-started from a perturbed solution (one closed-loop ms).
+    32 QPs: on 8 the median of either error moved by 2x between draws (session 7: after the
+    XLA path's one-pass equilibration the 8-QP draw had XLA at 1.3e-4 and the kernel at 3.2e-4;
+    on 32-QP draws of seeds 5, 6, 7 the two were within 15 % of each other)."""
     from mjx_loco.qp import controller_qps
-    b = controller_qps.controller_batch(8, seed=5)
+    b = controller_qps.controller_batch(32, seed=5)
     arrs = b.arrays
     sol = solve(*_f32(arrs), QPSettings.warm(200, backend="xla"))
     warm = QPWarmStart(x=np.asarray(sol.x), z=np.asarray(sol.z), y=np.asarray(sol.y), rho=np.asarray(sol.rho))

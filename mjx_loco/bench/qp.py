@@ -218,11 +218,13 @@ def fused_floor(n: int, m: int, iters: int, scaling: int, prox_every: int) -> di
     N, M = padded_sizes(n, m)
     pm = N * N + M * N                        # elements of P and A
     ops = (8 * pm                             # sanitise, symmetrise (twice: start and residuals)
-           + scaling * 8 * pm                 # Ruiz: |.|, two maxes, two scalings, cost scale
+           + scaling * (2 * N * N + 4 * M * N) + 3 * pm   # Ruiz: per step three weighted maxes over |P|,
+                                              # |A| (multiply + max); |.| and the scaling once
            + 2 * N * M * N + 2 * pm           # K0 = P + A^T diag(rho) A, Gershgorin bound
            + n * 6 * N * N                    # Cholesky: column extract (2), outer update (2), L update (2)
-           + n * 6 * N * N                    # L^-1 row by row: row extract (2), matvec (2), row write (2)
-           + 2 * N * N * M + 2 * M * N * M    # Bt = L^-1 A^T, S = Bt^T Bt
+           + n * (6 * N * N + 8 * N * M)      # L^-1 and L^-1 A^T row by row: A column extract (2),
+                                              # row extract (2), matvecs (2 each), row writes (2 each)
+           + 2 * M * N * M                    # S = Bt^T Bt
            + iters * (2 * M * M + 10 * M)     # ADMM iterations
            + ((iters - 1) // prox_every if prox_every > 0 and iters > 0 else 0) * (4 * N * M + 4 * N * N)
            + 6 * N * M + 2 * N * N)           # x, residuals, certificate

@@ -658,8 +658,9 @@ def controller_qp_settings(iters: int = 50, **kw):
     Why 50 iterations: in closed loop on flat ground (4 envs, 3 s, hard contact rows) the mean
     primal residual was 3.3e-3 at 25 and 1.1e-3 at 50; on a recorded 300-QP walking chain, 25 -> 50
     halves the error against OSQP. The warm solve is dominated by its per-QP setup (scaling,
-    factorisation, S = A K^-1 A^T), so the extra iterations cost less than their share suggests
-    (BENCHMARKS.md). ρ stays at TSIDConfig.qp_rho = 0.01: ρ = 1e-3 looked better on the recorded
+    factorisation, S = A K^-1 A^T), so the extra iterations cost less than their share suggests:
+    on an H200 (session 7, closed-chain QPs, 16384) 1 iteration ran at 1.38M QPs/s and 50 at 1.00M,
+    so the setup is 72 % of the solve (BENCHMARKS.md). ρ stays at TSIDConfig.qp_rho = 0.01: ρ = 1e-3 looked better on the recorded
     chain but gave residual spikes up to 7, and falls, in closed loop.
 
     Equilibration: OSQP's 10 Ruiz steps per solve. `scaling=1, warm_scaling=True` (one step from

@@ -2,7 +2,7 @@
 
 Why: `admm._solve_flat` is a chain of XLA ops (Ruiz scaling, K = P + σI + Aᵀ diag(ρ) A,
 batched Cholesky, a triangular solve, S = A K⁻¹ Aᵀ, then one launch chain per ADMM
-iteration). At the controller's size (n = 42, m = 58..70) every stage writes its (B, m, m)
+iteration). At the controller's size (n = 42..50, m = 50..70) every stage writes its (B, m, m)
 or (B, n, n) intermediates to HBM and reads them back, and the 50-iteration loop streams S
 from HBM once per iteration: 50 × 13-20 kB per QP. That bounds an XLA loop at ~3M QPs/s on
 an H100 before any setup (BENCHMARKS.md, the floor). Here a program loads its QP once
@@ -36,7 +36,9 @@ docs/bench/h200-s7/, no normal rows): closed-chain QPs (n 50, m 58) at 1.04M QPs
 1.00M at 16384; with 1 iteration instead of 50 it still runs at only 1.20M, so 87 % of its time is
 the setup (Ruiz, Cholesky, L⁻¹, S), the serial loops above. In the closed-chain env at 4096 envs it
 is 7 % faster than XLA, with twice XLA's median closed-loop residual. Not the default
-(`QPSettings.backend` is "xla"): no whole walk has run on it.
+(`QPSettings.backend` is "xla"): no whole walk has run on it. After those runs the kernel took the
+XLA path's one-pass equilibration and computes L⁻¹Aᵀ by substitution (more accurate on the CPU,
+BENCHMARKS.md "CPU, seventh session"); its GPU speed since is unmeasured.
 `python -m mjx_loco.bench.qp` times it next to the XLA program (rows "fused-wK");
 `experiments/fused_quick.py` is a one-minute check that needs no wheels.
 """
@@ -148,25 +150,33 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     # --- modified Ruiz equilibration + cost scaling (admm._ruiz) --------------------------
     _limit = _a._limit      # OSQP limit_scaling, the XLA solver's own (one traced operand per select)
 
+    # one pass per step over the ORIGINAL |P|, |A| with the current D, E folded in, the scaling
+    # applied once at the end: admm._ruiz's form (same scaling as OSQP's in-place loop; its
+    # scaled data are one rounding from the exact ones instead of ~20, as on the XLA path)
+    absP, absA = jnp.abs(P), jnp.abs(A)
+
+    def norms(D, E):
+        return (D * jnp.max(absP * D[:, None], axis=0), D * jnp.max(absA * E[:, None], axis=0),
+                E * jnp.max(absA * D[None, :], axis=1))
+
     def ruiz(_, c):
-        P, q, A, D, E, cs = c
-        dcol = jnp.maximum(jnp.max(jnp.abs(P), axis=0), jnp.max(jnp.abs(A), axis=0))
-        erow = jnp.max(jnp.abs(A), axis=1)
-        Dt = 1.0 / jnp.sqrt(_limit(dcol))
-        Et = 1.0 / jnp.sqrt(_limit(erow))
-        P = P * Dt[:, None] * Dt[None, :]
-        A = A * Et[:, None] * Dt[None, :]
-        q = q * Dt
+        D, E, cs, pc, ac, ar = c
+        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(cs * pc, ac)))
+        Et = 1.0 / jnp.sqrt(_limit(ar))
+        D, E = D * Dt, E * Et
+        pc, ac, ar = norms(D, E)
         # mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
-        pmean = jnp.sum(jnp.max(jnp.abs(P), axis=0)) / n
-        ct = jnp.maximum(_limit(pmean), _limit(_amax(q)))
-        ct = 1.0 / _limit(ct)
-        return P * ct, q * ct, A, D * Dt, E * Et, cs * ct
+        ct = jnp.maximum(_limit(cs * (jnp.sum(pc) / n)), _limit(cs * _amax(q * D)))
+        return D, E, cs / _limit(ct), pc, ac, ar
 
     ones_N = (iN >= 0).astype(jnp.float32)       # traced ones (loop carries must be IR values)
     ones_M = (iM >= 0).astype(jnp.float32)
-    init = (P, q, A, ones_N, ones_M, jnp.max(ones_N))
-    Ps, qs, As, D, E, cs = jax.lax.fori_loop(0, cfg.scaling, ruiz, init) if cfg.scaling else init
+    D, E, cs = ones_N, ones_M, jnp.max(ones_N)
+    if cfg.scaling:
+        D, E, cs, *_ = jax.lax.fori_loop(0, cfg.scaling, ruiz, (D, E, cs) + norms(D, E))
+    Ps = P * (cs * D[:, None] * D[None, :])
+    As = A * (E[:, None] * D[None, :])
+    qs = q * (cs * D)
     ls = jnp.where(lo_inf, -big, jnp.minimum(jnp.maximum(E * l, -big), big))
     us = jnp.where(hi_inf, big, jnp.minimum(jnp.maximum(E * u, -big), big))
     is_free = lo_inf & hi_inf
@@ -203,15 +213,23 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     dK = jnp.where(_fin(dK), dK, 1.0)
     L = jnp.where(bad, eyeN * dK[None, :], L)
 
-    def tri_inv(i, X):       # forward substitution on I: row i of X = L⁻¹
+    # Forward substitution on [Aᵀ, I] together, as admm._factor's one triangular solve: row i of
+    # Bt = L⁻¹Aᵀ and of X = L⁻¹. Bt by substitution, not as X·Aᵀ: that product of the explicit
+    # inverse carried ~3x the float32 error of the XLA path into S (tests/test_qp_fused.py).
+    rNM = jax.lax.broadcasted_iota(jnp.int32, (N, M), 0)
+    cMN = jax.lax.broadcasted_iota(jnp.int32, (M, N), 1)
+
+    def tri_inv(i, c):
+        X, Bt = c
         Li = jnp.sum(jnp.where(rN == i, L, 0.0), axis=0)
         dii = jnp.sum(jnp.where(iN == i, Li, 0.0))
-        v = mtv(X, jnp.where(iN < i, Li, 0.0))
-        row = ((iN == i).astype(jnp.float32) - v) / dii
-        return jnp.where(rN == i, row[None, :], X)
+        Lm = jnp.where(iN < i, Li, 0.0)
+        row_x = ((iN == i).astype(jnp.float32) - mtv(X, Lm)) / dii
+        row_b = (jnp.sum(jnp.where(cMN == i, As, 0.0), axis=1) - mtv(Bt, Lm)) / dii
+        return jnp.where(rN == i, row_x[None, :], X), jnp.where(rNM == i, row_b[None, :], Bt)
 
-    X = jax.lax.fori_loop(0, n, tri_inv, pad_diag / jnp.sqrt(sig))
-    Bt = jnp.dot(X, As.T, precision=HIGHEST)           # (N, M)  L⁻¹ Aᵀ
+    # padded rows (i >= n): X = σ^-1/2 on the diagonal, Bt = 0 (the padded columns of A are 0)
+    X, Bt = jax.lax.fori_loop(0, n, tri_inv, (pad_diag / jnp.sqrt(sig), (rNM < 0).astype(jnp.float32)))
     S = jnp.dot(Bt.T, Bt, precision=HIGHEST)           # (M, M)  A K⁻¹ Aᵀ
 
     def set_q(xc):
