@@ -28,6 +28,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from mjx_loco.bench.qp import _time_solve
 from mjx_loco.qp import admm
 from mjx_loco.qp.admm import tri_inv_blocked
 
@@ -55,15 +56,9 @@ def ruiz_rewriting(P, q, A, iters):
 
 
 def timed(fn, *args, reps=5):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), first
+    """(median s, first-call s) of fn(*args), as bench.qp times its solves."""
+    _, first, med, _ = _time_solve(fn, args, reps)
+    return med, first
 
 
 def main(argv=None):

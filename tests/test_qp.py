@@ -383,8 +383,8 @@ def test_tri_inv_blocked_is_the_inverse():
 
 
 def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default):
-    """The whole solve with QPSettings(triangular="blocked") gives the default (trsm) solve's
-    answer: the same iterates up to float32 rounding, so the same accuracy against OSQP."""
+    """The whole cold default solve with QPSettings(triangular="blocked") meets the accuracy
+    target against OSQP, within 2x of the default (trsm) solve's median error, with no failure flags."""
     b, r = tsid_batch
     blk = solve(*b.as_f32().arrays, QPSettings(triangular="blocked"))
     e_blk, e_trsm = ref.rel_err(blk.x, r.x), ref.rel_err(tsid_default.x, r.x)

@@ -14,8 +14,8 @@ float32; the cold default (ρ updates, active-set polishing with an (n+m)² LU) 
 The algorithm is `admm._solve_flat`'s, step for step (same sanitising, Ruiz + cost scaling,
 conditioning guard, lagged proximal centre every `prox_every` iterations, OSQP residuals and
 primal-infeasibility test); only the order of floating-point sums differs. The dense
-factorisation is a right-looking Cholesky and an explicit L⁻¹, both unrolled over the true n
-(the padded columns are diagonal).
+factorisation is a right-looking Cholesky, then one forward substitution for L⁻¹ and L⁻¹Aᵀ
+together, both unrolled over the true n (the padded columns are diagonal).
 
 Padding: Triton tensors must have power-of-2 sizes, so QPs are zero-padded to N = 2^⌈log2 n⌉
 columns and M = 2^⌈log2 m⌉ rows (≥ 16). Padded rows are free (±inf bounds), padded columns
