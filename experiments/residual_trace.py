@@ -152,6 +152,7 @@ def run_trace(envs: int, steps: int, family: str, env_cfg: E.EnvConfig, seed: in
     return {"envs": envs, "steps": steps, "family": family, "alive_frac": float(alive[-1].mean()),
             "qp_iters": env_cfg.qp.iters, "qp_tick_iters": env_cfg.qp_tick.iters,
             "qp_ruiz": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
+            "qp_triangular": env_cfg.qp.triangular, "qp_loop": env_cfg.qp.loop,
             "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode,
             "normal_rows": env_cfg.tsid.normal_rows,
             "backend": jax.default_backend(), "stats": stats}
@@ -162,12 +163,7 @@ def main(argv=None):
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--family", default="flat", help="flat or one of " + ", ".join(T.FAMILIES))
-    ap.add_argument("--qp-iters", type=int, default=None)
-    ap.add_argument("--qp-tick-iters", type=int, default=None, help="0 = the tick ms solves as every ms")
-    ap.add_argument("--qp-ruiz", type=int, default=None,
-                    help="Ruiz steps per solve (QPSettings.scaling) of the per-ms and tick solves")
-    ap.add_argument("--qp-warm-scaling", type=int, default=None, choices=(0, 1),
-                    help="1: start each solve's equilibration from the last ms's (QPSettings.warm_scaling)")
+    E.add_qp_cli(ap)
     ap.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
                     help="TSIDConfig.normal_rows (default off)")
     ap.add_argument("--open-chain", action="store_true")
@@ -179,15 +175,9 @@ def main(argv=None):
     cfg = dataclasses.replace(E.EnvConfig(terrain_obs="none", vx_range=(0.5, 0.5), vy_range=(0.0, 0.0),
                                           closed_chain=not a.open_chain),
                               episode_length=max(E.EnvConfig().episode_length, a.steps))
-    cfg = cfg.with_qp(iters=a.qp_iters, tick_iters=a.qp_tick_iters)
+    cfg = E.with_qp_cli(cfg, a)
     if a.normal_rows is not None:
         cfg = cfg.with_tsid(normal_rows=a.normal_rows)
-    sc = {k: v for k, v in (("scaling", a.qp_ruiz), ("warm_scaling", None if a.qp_warm_scaling is None
-                                                      else bool(a.qp_warm_scaling))) if v is not None}
-    if sc:
-        cfg = dataclasses.replace(cfg, qp=dataclasses.replace(cfg.qp, **sc).validate(),
-                                  qp_tick=None if cfg.qp_tick is None
-                                  else dataclasses.replace(cfg.qp_tick, **sc).validate())
     res = run_trace(a.envs, a.steps, a.family, cfg)
     print(f"alive at the end: {res['alive_frac']:.2f}; qp iters {res['qp_iters']}, tick {res['qp_tick_iters']}")
     for k in ("qp/prim_res", "qp/prim_res_max"):

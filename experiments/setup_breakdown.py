@@ -17,10 +17,16 @@ recursive 2×2 blocking (X21 = -X22 L21 X11) with batched matmuls at HIGHEST pre
 8×8 leaves, then L⁻¹Aᵀ as one matmul (QPSettings.triangular="blocked"), alone and in the whole
 warm solve, with its accuracy ‖L⁻¹L − I‖∞ next to solve_triangular's. Needs only jax
 (no mujoco): `PYTHONPATH=$PWD python3 experiments/setup_breakdown.py`.
+
+Since session 8 it also times the loop alone as one Pallas kernel per QP (`admm_loop_50_kernel`,
+qp/fused.py loop_call), and the whole solve at the controller's setting (one Ruiz step from the
+warm start's scaling, blocked inverse) with XLA's loop and with the kernel
+(`controller_setting_50_loop_{xla,pallas}`). Off the GPU the kernel is interpreted (slow).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -109,7 +115,17 @@ def main(argv=None):
     loop = jax.jit(lambda F, z, y: admm._admm_loop(F, z, y, rho_vec, lo, hi, a.iters, st, y)[:2])
     z0, y0 = jnp.zeros((B, m)), jnp.zeros((B, m))
     whole = {(k, t): jax.jit(lambda P, q, A, l, u, k=k, t=t: admm.solve(
-        P, q, A, l, u, admm.QPSettings.warm(k, triangular=t)).x) for k in (a.iters, 1) for t in admm.TRIANGULAR}
+        P, q, A, l, u, admm.QPSettings.warm(k, triangular=t)).x) for k in (a.iters, 1) for t in ("trsm", "blocked")}
+    # the controller's setting (control.tsid.controller_qp_settings: one Ruiz step from the warm
+    # start's scaling, blocked inverse), warm-started from a solve of the same QPs, with XLA's loop
+    # and with the loop kernel (QPSettings.loop="pallas", qp/fused.py loop_call)
+    from mjx_loco.qp import fused
+    ctrl = admm.QPSettings.warm(a.iters, scaling=1, warm_scaling=True, triangular="blocked")
+    prev = jax.block_until_ready(admm.solve(P, q, A, lo, hi, admm.QPSettings.warm(a.iters)))
+    ctrl_fns = {lp: jax.jit(lambda P, q, A, l, u, w, lp=lp: admm.solve(
+        P, q, A, l, u, dataclasses.replace(ctrl, loop=lp), warm=w).x) for lp in ("xla", "pallas")}
+    loopk = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y, rho_vec,
+                                                     lo, hi, F.sig, st)[:2])
 
     rows = {}
     ruiz_old = jax.jit(lambda P, q, A: ruiz_rewriting(P, q, A, 10)[:3])
@@ -117,9 +133,12 @@ def main(argv=None):
                            ("form_K", kform, (Ps, As, rho_vec)),
                            ("cholesky", chol, (K,)), ("trsm_[At,I]", trsm, (L, As)), ("form_S", sform, (W,)),
                            (f"admm_loop_{a.iters}", loop, (F, z0, y0)),
+                           (f"admm_loop_{a.iters}_kernel", loopk, (F, z0, y0)),
                            ("alt_blocked_Linv_and_LinvAt", blocked, (L, As)),
                            *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
-                             for (k, t) in whole)):
+                             for (k, t) in whole),
+                           *((f"controller_setting_{a.iters}_loop_{lp}", fn, (P, q, A, lo, hi, prev))
+                             for lp, fn in ctrl_fns.items())):
         med, first = timed(fn, *args, reps=a.reps)
         rows[name] = {"ms": med * 1e3, "ns_per_qp": med / B * 1e9, "first_call_s": first}
         print(f"{name:30s} {med * 1e3:9.3f} ms  {med / B * 1e9:8.1f} ns/QP  (first call {first:.2f} s)", flush=True)

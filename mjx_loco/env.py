@@ -151,8 +151,9 @@ class EnvConfig:
     # the 1e-3 target (9.95e-4, 16 flat envs, 9 s,
     # docs/results/walk_flat16_closed_soft_cpu.json). 150 iterations there gave 6.9e-4
     # (docs/results/walk_flat16_closed_soft_tick150_cpu.json) for (150 + 29 * 50) / (30 * 50) = 1.07x
-    # the QP iterations. Set it with `with_qp(tick_iters=...)`, which keeps its other settings = `qp`.
-    qp_tick: Optional[QPSettings] = tsid_lib.controller_qp_settings(150)
+    # the QP iterations. Set it with `with_qp(tick_iters=...)`, which keeps its other settings = `qp`
+    # except the equilibration: the tick solve runs OSQP's full one (control.tsid.tick_qp_settings).
+    qp_tick: Optional[QPSettings] = tsid_lib.tick_qp_settings(tsid_lib.controller_qp_settings(), 150)
 
     def validate(self) -> "EnvConfig":
         choice("terrain_obs", self.terrain_obs, TERRAIN_OBS)
@@ -177,22 +178,30 @@ class EnvConfig:
         return self
 
     def with_qp(self, iters: Optional[int] = None, backend: Optional[str] = None,
-                tick_iters: Optional[int] = None) -> "EnvConfig":
-        """A copy with the per-ms solve's iterations and/or backend changed; the tick solve
-        (`qp_tick`) follows `qp` in everything but its iteration count. tick_iters = 0 drops the
-        separate tick solve (that ms then uses `qp`). One-line UsageError on bad values."""
+                tick_iters: Optional[int] = None, ruiz: Optional[int] = None,
+                warm_scaling: Optional[bool] = None, triangular: Optional[str] = None,
+                loop: Optional[str] = None) -> "EnvConfig":
+        """A copy with the per-ms solve's settings changed; the tick solve (`qp_tick`) follows
+        `qp` in everything but its iteration count and equilibration (tsid.tick_qp_settings). tick_iters = 0 drops the separate tick solve
+        (that ms then uses `qp`). ruiz / warm_scaling / triangular / loop set QPSettings.scaling /
+        .warm_scaling / .triangular / .loop. One-line UsageError on bad values."""
         check(iters is None or (isinstance(iters, int) and iters >= 0), f"qp iters {iters!r} must be an int >= 0")
         check(tick_iters is None or (isinstance(tick_iters, int) and tick_iters >= 0),
               f"qp tick iters {tick_iters!r} must be an int >= 0 (0 = as every ms)")
         check(backend is None or backend in QP_BACKENDS, f"unknown qp backend {backend!r}; allowed: {', '.join(QP_BACKENDS)}")
+        check(ruiz is None or (isinstance(ruiz, int) and ruiz >= 0), f"qp ruiz steps {ruiz!r} must be an int >= 0")
+        check(not (warm_scaling and backend in ("pallas", "auto")),
+              f"qp warm scaling is XLA-only; got backend {backend!r} (the fused kernel equilibrates from the identity)")
         qp = self.qp
-        if iters is not None:
-            qp = dataclasses.replace(qp, iters=iters)
+        sc = {k: v for k, v in (("iters", iters), ("scaling", ruiz), ("warm_scaling", warm_scaling),
+                                ("triangular", triangular), ("loop", loop)) if v is not None}
+        if sc:
+            qp = dataclasses.replace(qp, **sc).validate()
         if backend is not None:
             qp = qp.with_backend(backend)
         tick = self.qp_tick if tick_iters is None else (None if tick_iters == 0 else tick_iters)
         if tick is not None:
-            tick = dataclasses.replace(qp, iters=tick if isinstance(tick, int) else tick.iters)
+            tick = tsid_lib.tick_qp_settings(qp, tick if isinstance(tick, int) else tick.iters)
         return dataclasses.replace(self, qp=qp, qp_tick=tick)
 
     def with_tsid(self, **changes) -> "EnvConfig":
@@ -827,3 +836,30 @@ class _FootContacts:
             w = on2.astype(jnp.float32) - on1.astype(jnp.float32)
             out.append(jnp.sum(world * w[:, None], axis=0))
         return jnp.stack(out)
+
+
+def add_qp_cli(p) -> None:
+    """The QP flags shared by walk_demo, bench.env and experiments.residual_trace (EnvConfig.with_qp)."""
+    import argparse
+    p.add_argument("--qp-iters", type=int, default=None, help="warm ADMM iterations per physics step")
+    p.add_argument("--qp-tick-iters", type=int, default=None,
+                   help="ADMM iterations of the first ms after each policy tick (default: EnvConfig.qp_tick; 0 = as every ms)")
+    p.add_argument("--qp-backend", default=None,
+                   help="QP solver of the 1 kHz loop: xla (default) | pallas (the fused kernel, qp/fused.py) | auto")
+    p.add_argument("--qp-ruiz", type=int, default=None,
+                   help="Ruiz equilibration steps per solve (QPSettings.scaling; default 10)")
+    p.add_argument("--qp-warm-scaling", action=argparse.BooleanOptionalAction, default=None,
+                   help="start each solve's equilibration from the last ms's (QPSettings.warm_scaling; XLA only)")
+    p.add_argument("--qp-triangular", default=None, choices=("trsm", "blocked", "auto"),
+                   help="how the factorisation gets L^-1 (QPSettings.triangular; controller default auto = blocked on a GPU)")
+    p.add_argument("--qp-loop", default=None, choices=("xla", "pallas", "auto"),
+                   help="the ADMM iterations as XLA ops (default) or one Pallas kernel per QP (QPSettings.loop; experimental)")
+
+
+def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
+    """cfg with the flags of add_qp_cli applied."""
+    check(args.qp_backend in (None,) + QP_BACKENDS,
+          f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
+    return cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
+                       ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
+                       loop=args.qp_loop)

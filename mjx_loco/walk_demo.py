@@ -29,7 +29,7 @@ from mjx_loco import _compat
 from mjx_loco import terrain as T
 from mjx_loco.common import (Progress, check, cli_main, config_to_dict, prepare_run_dir, replace_config,
                              write_json)
-from mjx_loco.env import QP_BACKENDS, EnvConfig, LocoEnv
+from mjx_loco.env import EnvConfig, LocoEnv, add_qp_cli, with_qp_cli
 from mjx_loco.planner import HeuristicPlanner, PlannerConfig
 
 FLAT = "flat"
@@ -245,6 +245,7 @@ def _summary(cfg: WalkConfig, env_cfg: EnvConfig, planner_cfg: PlannerConfig, pa
                    "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode,
                    "normal_rows": env_cfg.tsid.normal_rows,
                    "qp_ruiz_iters": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
+                   "qp_triangular": env_cfg.qp.triangular, "qp_loop": env_cfg.qp.loop,
                    "qp_pallas_warps": env_cfg.qp.pallas_warps},
            "steps": cfg.steps, "complete": complete, "families": {}}
     for i, f in enumerate(REPORT_FAMILIES):
@@ -319,16 +320,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--time-budget", type=float, default=None,
                    help="stop after the chunk that crosses this many seconds (0 = none; full preset: 420)")
     p.add_argument("--families", default=None, help="comma-separated subset of " + ",".join(REPORT_FAMILIES))
-    p.add_argument("--qp-iters", type=int, default=None, help="warm ADMM iterations per physics step")
+    add_qp_cli(p)
     chain = p.add_mutually_exclusive_group()
     chain.add_argument("--closed-chain", dest="closed_chain", action="store_true", default=None,
                        help="the closed-chain robot (toe rods closed by MJCF connect equalities)")
     chain.add_argument("--open-chain", dest="closed_chain", action="store_false",
                        help="the open-chain robot")
-    p.add_argument("--qp-tick-iters", type=int, default=None,
-                   help="ADMM iterations of the first ms after each policy tick (default: EnvConfig.qp_tick; 0 = as every ms)")
-    p.add_argument("--qp-backend", default=None,
-                   help="QP solver of the 1 kHz loop: xla (default) | pallas (the fused kernel, qp/fused.py) | auto")
     p.add_argument("--contact-mode", default=None, help="stance-foot rows of the TSID: soft (default, TSIDConfig) | hard")
     p.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
                    help="the TSID's 0 <= f_n <= f_max rows, 8 QP rows (default: TSIDConfig.normal_rows, off)")
@@ -344,9 +341,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.families:
         over["families"] = tuple(s.strip() for s in args.families.split(",") if s.strip())
     cfg = validate(replace_config(cfg, over))
-    check(args.qp_backend in (None,) + QP_BACKENDS,
-          f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
-    env_cfg = EnvConfig().with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters)
+    env_cfg = with_qp_cli(EnvConfig(), args)
     if args.closed_chain is not None:
         env_cfg = replace_config(env_cfg, {"closed_chain": args.closed_chain})
     if args.contact_mode is not None:

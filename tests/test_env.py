@@ -228,16 +228,16 @@ def test_random_reset_draws_families_and_terrains():
 def test_qp_tick_settings_used_on_the_first_ms_only(env, batch):
     """EnvConfig.qp_tick: the first ms after a policy tick solves with its settings. The same
     settings as `qp` give the same step as no tick solve (None) up to float rounding (so nothing
-    else changes); more iterations there lower the policy step's mean QP residual (qp/prim_res)."""
+    else changes); the default tick solve's settings (more iterations, and OSQP's full
+    equilibration: control.tsid.tick_qp_settings) with 300 iterations lower the policy step's mean
+    QP residual (qp/prim_res)."""
     import dataclasses
-
-    from mjx_loco.control import tsid as tsid_lib
 
     s0, a0 = batch["states"][1], batch["actions"][1]
     flat = slice(len(FAMS), len(FAMS) + 1)
     s0, a0 = jax.tree.map(lambda x: x[flat], s0), a0[flat]
     out = {}
-    for name, tick in (("none", None), ("same", env.cfg.qp), ("more", tsid_lib.controller_qp_settings(300))):
+    for name, tick in (("none", None), ("same", env.cfg.qp), ("more", dataclasses.replace(env.cfg.qp_tick, iters=300))):
         e = LocoEnv(dataclasses.replace(env.cfg, qp_tick=tick))
         out[name] = jax.jit(jax.vmap(e.step))(s0, a0)
     res = {k: float(v.metrics["qp/prim_res"][0]) for k, v in out.items()}
@@ -258,6 +258,11 @@ def test_with_qp_keeps_the_tick_solve_in_step():
     assert d.qp.iters == 40 and d.qp.backend == "pallas"
     assert d.qp_tick.backend == "pallas" and d.qp_tick.iters == c.qp_tick.iters
     assert d.qp_tick == dataclasses.replace(d.qp, iters=c.qp_tick.iters)
+    # ... and for its equilibration: with the controller's warm-started scaling (the default), the
+    # tick solve runs OSQP's full one (control.tsid.tick_qp_settings); without it, the same as qp
+    assert (c.qp.warm_scaling, c.qp_tick.warm_scaling, c.qp_tick.scaling) == (True, False, 10)
+    e = c.with_qp(ruiz=3, warm_scaling=False, triangular="blocked", loop="pallas")
+    assert e.qp_tick == dataclasses.replace(e.qp, iters=c.qp_tick.iters) and e.qp_tick.scaling == 3
     assert c.with_qp(tick_iters=0).qp_tick is None
     assert c.with_qp(tick_iters=0).with_qp(tick_iters=120).qp_tick.iters == 120
     for kw in ({"iters": -1}, {"tick_iters": -2}, {"backend": "cuda"}):

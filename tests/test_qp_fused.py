@@ -9,6 +9,8 @@ Float32 rounding differs between the two programs (different summation orders, �
 cond up to 1e6), so equality is checked against a float64 run of the XLA solver with the same
 settings: the kernel must be as close to it as the float32 XLA solver is.
 """
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -187,6 +189,90 @@ def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
 
     B = 3
     shapes = [(B, n, n), (B, n), (B, m, n), (B, m), (B, m), (B, n), (B, m), (B, m), (B,)]
+    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text
+    assert verified == [True]
+
+
+# --- QPSettings.loop="pallas": XLA's setup, the iterations as one kernel per QP ---------------
+
+@pytest.mark.parametrize("n,m,kw", [(20, 30, {}), (33, 70, {"triangular": "blocked"})])
+def test_loop_kernel_matches_xla_loop(n, m, kw):
+    """Same setup program, same iteration: the loop kernel's iterates equal XLA's up to float32
+    summation order (a dropped proximal refresh, a wrong segment count or a padding leak moves x
+    by far more than 1e-4 after 30 iterations)."""
+    arrs = _f32(_random_qps(np.random.default_rng(n + 1), 5, n, m))
+    a = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, **kw))
+    b = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, loop="pallas", **kw))
+    scale = np.maximum(1.0, np.abs(np.asarray(a.x)).max(-1))
+    assert (np.abs(np.asarray(b.x) - np.asarray(a.x)).max(-1) / scale).max() < 1e-4
+    np.testing.assert_allclose(np.asarray(b.prim_res), np.asarray(a.prim_res), rtol=1e-3, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(b.flags), np.asarray(a.flags))
+    assert np.asarray(b.z).shape == (5, m) and np.isfinite(np.asarray(b.y)).all()
+
+
+def test_loop_kernel_with_the_controllers_settings():
+    """The controller's setting (one Ruiz step from the warm start's scaling, 50 iterations, two
+    proximal segments) on its own closed-chain QPs, warm-started from a perturbed solution: the
+    loop kernel gives XLA's solution and the same scaling out."""
+    from mjx_loco.control.tsid import controller_qp_settings
+    from mjx_loco.qp import controller_qps
+    b = controller_qps.controller_batch(6, seed=3, closed_chain=True)
+    arrs = _f32(b.arrays)
+    sol = solve(*arrs, QPSettings.warm(200))
+    warm = QPWarmStart(x=sol.x, z=sol.z, y=sol.y, rho=sol.rho, scale_d=sol.scale_d, scale_e=sol.scale_e,
+                       scale_c=sol.scale_c)
+    q = arrs[1] * (1 + 0.01 * np.random.default_rng(2).normal(size=arrs[1].shape)).astype(np.float32)
+    arrs = (arrs[0], q) + tuple(arrs[2:])
+    st = controller_qp_settings()
+    a = solve(*arrs, st, warm=warm)
+    k = solve(*arrs, dataclasses.replace(st, loop="pallas").validate(), warm=warm)
+    scale = np.maximum(1.0, np.abs(np.asarray(a.x)).max(-1))
+    assert (np.abs(np.asarray(k.x) - np.asarray(a.x)).max(-1) / scale).max() < 1e-4
+    np.testing.assert_allclose(np.asarray(k.scale_d), np.asarray(a.scale_d), rtol=1e-6)
+
+
+def test_loop_kernel_selection_and_errors():
+    with pytest.raises(UsageError, match="loop='pallas' runs no ρ update"):
+        QPSettings(loop="pallas").validate()            # the cold default re-estimates ρ
+    with pytest.raises(UsageError, match="QPSettings.loop='gpu'; allowed: xla, pallas, auto"):
+        QPSettings.warm(loop="gpu").validate()
+    arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
+    if jax.default_backend() != "gpu":                  # 'auto' off the GPU is XLA's loop, bit for bit
+        a = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, loop="auto"))
+        np.testing.assert_array_equal(np.asarray(a.x), np.asarray(solve(*arrs, XLA).x))
+    # ρ updates past the iteration budget never run, so they are allowed
+    QPSettings.warm(ITERS, loop="pallas", rho_updates=(ITERS,)).validate()
+    with jax.enable_x64(True):
+        with pytest.raises(UsageError, match="needs float32"):
+            solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, loop="pallas"))
+
+
+@pytest.mark.parametrize("n,m", [(42, 50), (50, 58)])
+def test_loop_kernel_lowers_to_triton(n, m, monkeypatch):
+    """As test_fused_kernel_lowers_to_triton, for the loop kernel at the open- and closed-chain
+    sizes (no normal rows), under jax.vmap as the env calls the solver."""
+    from jax._src.pallas.triton import lowering as triton_lowering
+
+    orig = triton_lowering.lower_jaxpr_to_triton_module
+    verified = []
+
+    def lower_and_verify(*a, **k):
+        res = orig(*a, **k)
+        verified.append(res.module.operation.verify())
+        return res
+
+    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
+    st = QPSettings.warm(50, loop="pallas")
+
+    def one(S, Bt, Li, qs, b, z, y, rv, ls, us, sig):
+        out = fused.loop_call(S[None], Bt[None], Li[None], qs[None], b[None], z[None], y[None], rv[None],
+                              ls[None], us[None], sig[None], st, interpret=False)
+        return [o[0] for o in out]
+
+    B = 3
+    shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
     args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
     text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text

@@ -48,6 +48,8 @@ def test_flat_walk_qp_residuals_small(result):
 @pytest.mark.parametrize("argv, needle", [
     (["--contact-mode", "bogus"], "--contact-mode 'bogus'; allowed: hard, soft"),
     (["--qp-backend", "cuda"], "--qp-backend 'cuda'; allowed: xla, pallas, auto"),
+    (["--qp-backend", "pallas", "--qp-warm-scaling"], "qp warm scaling is XLA-only; got backend 'pallas'"),
+    (["--qp-ruiz", "-1"], "qp ruiz steps -1 must be an int >= 0"),
     (["--preset", "huge"], "unknown preset 'huge'"),
     (["--families", "flat,lava"], "unknown family 'lava'"),
 ])

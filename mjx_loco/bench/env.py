@@ -56,7 +56,7 @@ from jax import lax
 
 from mjx_loco import _compat
 from mjx_loco.common import check, cli_main, config_to_dict, write_json
-from mjx_loco.env import EnvConfig, LocoEnv, PDController
+from mjx_loco.env import EnvConfig, LocoEnv, PDController, add_qp_cli, with_qp_cli
 from mjx_loco.planner import HeuristicPlanner
 from mjx_loco.qp import admm
 
@@ -231,6 +231,7 @@ def model_counts(env: LocoEnv) -> dict:
         out.update({"qp_n": int(tm.n_x), "qp_m": int(tm.rows(env.cfg.tsid)), "qp_iters": int(qp.iters),
                     "qp_tick_iters": None if env.cfg.qp_tick is None else int(env.cfg.qp_tick.iters),
                     "qp_ruiz_iters": int(qp.scaling), "qp_warm_scaling": bool(qp.warm_scaling),
+                    "qp_triangular": qp.triangular, "qp_loop": qp.loop,
                     "qp_backend": qp.backend, "qp_pallas_warps": int(qp.pallas_warps),
                     "qp_backend_used": "pallas" if admm._use_fused(qp, jnp.float32) else "xla"})
     return out
@@ -642,18 +643,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--breakdown-envs", type=int, default=None,
                     help="batch size of the ablation breakdown and the closed chain (default 4096; 0 = none)")
     ap.add_argument("--no-closed", action="store_true", help="skip the closed-chain comparison")
+    ap.add_argument("--no-parts", action="store_true",
+                    help="skip the ablation variants behind the shares (pd_env, assembly, qp); keeps the closed chain")
     ap.add_argument("--steps", type=int, default=None, help="policy steps per timed call (default 5; quick 1)")
     ap.add_argument("--reps", type=int, default=None, help="timed calls after a warm-up call (default 3; quick 1)")
     ap.add_argument("--budget-s", type=float, default=None,
                     help="wall-clock budget incl. compiles; later groups are skipped (default 270; quick 600)")
     ap.add_argument("--compile-workers", type=int, default=None,
                     help="threads compiling ahead (default: 4 on GPU, 2 on CPU)")
-    ap.add_argument("--qp-tick-iters", type=int, default=None,
-                    help="ADMM iterations of the first ms after each policy tick (default: EnvConfig.qp_tick; 0 = as every ms)")
-    ap.add_argument("--qp-iters", type=int, default=None, help="warm ADMM iterations per physics step")
-    ap.add_argument("--qp-backend", default=None, choices=("xla", "pallas", "auto"),
-                    help="QPSettings.backend of the per-ms solve (default: the controller's, auto = the fused "
-                         "Pallas kernel on a GPU)")
+    add_qp_cli(ap)
     ap.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
                     help="the TSID's 8 normal-force rows 0 <= f_n <= f_max (default: TSIDConfig.normal_rows, off)")
     ap.add_argument("--out", default="runs/bench-env")
@@ -672,7 +670,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     # the size sweep and the breakdown run the open chain; the closed chain (the env default since
     # the third session) is the comparison group at --breakdown-envs, as the 30 % rule needs
     base = dataclasses.replace(EnvConfig(), closed_chain=False)
-    base = base.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters)
+    base = with_qp_cli(base, args)
     if args.normal_rows is not None:
         base = base.with_tsid(normal_rows=args.normal_rows)
     out = Path(args.out)
@@ -680,7 +678,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     closed = not args.no_closed and (bd > 0)
     log(f"bench-env on {jax.devices()[0].device_kind}: envs {envs}, breakdown {bd or 'none'}, closed {closed}, "
         f"{steps} steps x {reps} reps, budget {budget:.0f} s, {workers} compile workers -> {out}")
-    res = run_bench(envs, bd or None, closed, steps, reps, base, budget, workers, q, out)
+    res = run_bench(envs, bd or None, closed, steps, reps, base, budget, workers, q, out,
+                    **({"variants_bd": ()} if args.no_parts else {}))
     print(f"wrote {out / 'bench_env.json'}", flush=True)
     print(format_table(res), flush=True)
     if res["skipped"]:

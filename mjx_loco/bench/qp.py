@@ -29,8 +29,10 @@ against OSQP at eps 1e-9, the number of non-finite entries and the flag counts.
 OSQP (C, one CPU core, default eps 1e-3, cold) is timed on `--osqp-n` QPs of the same pool.
 The "warm" rows run the XLA program (QPSettings.backend='xla'); with --warm-backends
 xla,pallas (the default on a GPU) "fused-wK" rows run the same settings as one fused Pallas
-kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps); the controller
-runs the XLA program unless its backend is set (EnvConfig.with_qp(backend=...)).
+kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps), and a "loopk" row
+the warm settings with only the ADMM iterations as one Pallas kernel per QP (QPSettings.loop=
+"pallas"); the controller runs the XLA program unless its backend or loop is set
+(EnvConfig.with_qp(backend=..., loop=...)).
 
 The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
 few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the
@@ -89,17 +91,19 @@ def _parse(argv):
     p.add_argument("--matvec", default=None, choices=("einsum", "reduce"),
                    help="QPSettings.matvec for both settings (speed only; default: the settings' own)")
     p.add_argument("--unroll", type=int, default=None, help="QPSettings.unroll for both settings (speed only)")
-    p.add_argument("--triangular", default=None, choices=("trsm", "blocked"),
-                   help="QPSettings.triangular for the XLA rows (speed only; default: the settings' own, trsm)")
+    p.add_argument("--triangular", default=None, choices=("trsm", "blocked", "auto"),
+                   help="QPSettings.triangular for the XLA rows (speed only; default: the settings' own: "
+                        "trsm cold, auto = blocked on a GPU warm)")
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
     p.add_argument("--pallas-warps", default="16",
                    help="comma-separated Triton warps per program for the pallas rows (default 16, "
                         "QPSettings' default)")
-    p.add_argument("--warm-scaling", action="store_true",
-                   help="warm XLA rows start each solve's equilibration from the previous solution's, with "
-                        "one Ruiz step (QPSettings scaling=1, warm_scaling=True) instead of 10 from the identity")
+    p.add_argument("--warm-scaling", action=argparse.BooleanOptionalAction, default=None,
+                   help="warm XLA rows: one Ruiz step from the previous solution's equilibration (QPSettings "
+                        "scaling=1, warm_scaling=True), or with --no-warm-scaling OSQP's 10 from the identity "
+                        "(default: the controller's setting, which is the former)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.warm_backends is not None:
@@ -292,8 +296,9 @@ def _main(argv: Sequence[str] | None = None) -> None:
     import dataclasses
 
     warm_s = dataclasses.replace(warm_s, backend="xla")   # the "warm" rows: the XLA program
-    if a.warm_scaling:
-        warm_s = dataclasses.replace(warm_s, scaling=1, warm_scaling=True).validate()
+    if a.warm_scaling is not None:
+        warm_s = dataclasses.replace(warm_s, **(dict(scaling=1, warm_scaling=True) if a.warm_scaling
+                                                 else dict(scaling=10, warm_scaling=False))).validate()
     if a.warm_backends is None:
         a.warm_backends = ["xla", "pallas"] if jax.default_backend() == "gpu" else ["xla"]
     # extra warm rows: the same settings as one fused kernel per QP (mjx_loco.qp.fused)
@@ -305,13 +310,17 @@ def _main(argv: Sequence[str] | None = None) -> None:
     if speed:
         cold_s = dataclasses.replace(cold_s, **speed).validate()
         warm_s = dataclasses.replace(warm_s, **speed).validate()
+    # "loopk": the warm XLA row's settings with the iterations as one Pallas kernel per QP
+    # (QPSettings.loop="pallas"; XLA's setup, so it keeps the warm-started scaling)
+    loop_s = {"loopk": dataclasses.replace(warm_s, loop="pallas").validate()} if "pallas" in a.warm_backends else {}
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),
                   args=vars(a), bandwidth_bytes_per_s=bw, bandwidth_source=bw_src,
                   cold_settings=_settings_dict(cold_s), warm_settings=_settings_dict(warm_s),
                   warm_settings_source=warm_src, warm_backends=a.warm_backends,
-                  fused_settings={k: _settings_dict(v) for k, v in fused_s.items()}, results=[])
+                  fused_settings={k: _settings_dict(v) for k, v in fused_s.items()},
+                  loop_settings={k: _settings_dict(v) for k, v in loop_s.items()}, results=[])
     print(f"device {dev_name} ({dev.platform}), jax {jax.__version__}, bandwidth "
           f"{'?' if bw is None else f'{bw / 1e12:.2f} TB/s'} [{bw_src}]", flush=True)
 
@@ -393,12 +402,13 @@ def _main(argv: Sequence[str] | None = None) -> None:
             wargs = cur + (prev_sol.x, prev_sol.z, prev_sol.y, wrho, prev_sol.scale_d, prev_sol.scale_e,
                            prev_sol.scale_c)
             variants = ([("warm", warm_j)] if "xla" in a.warm_backends else []) + \
-                [(k, warm_with(v)) for k, v in fused_s.items() if k not in result.get("failed", {})]
+                [(k, warm_with(v)) for k, v in fused_s.items() if k not in result.get("failed", {})] + \
+                [(k, warm_with(v)) for k, v in loop_s.items() if k not in result.get("failed", {})]
             for key, fn in list(variants):
                 try:
                     wsol, wfirst, wmed, wts = _time_solve(fn, wargs, a.reps)
                 except Exception as e:   # a kernel that fails to compile must not cost the other rows
-                    if not key.startswith("fused"):
+                    if not (key.startswith("fused") or key in loop_s):
                         raise
                     msg = f"{type(e).__name__}: {str(e)[:400]}"
                     print(f"batch {B}: {key} failed: {msg}", flush=True)
@@ -457,7 +467,7 @@ def _table(result: dict, out: Path) -> None:
         print(f"fused kernel floor: {ff['ops'] / 1e6:.2f} M ops and {ff['bytes'] / 1e3:.1f} kB per QP "
               f"(tiles {ff['N']}x{ff['M']})")
     for r in result["results"]:
-        for key in [k for k in r if k == "cold" or k == "warm" or k.startswith("fused")]:
+        for key in [k for k in r if k in ("cold", "warm", "loopk") or k.startswith("fused")]:
             c = r[key]
             frac = "?" if c["frac_of_bandwidth"] is None else f"{100 * c['frac_of_bandwidth']:.0f}%"
             print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c['first_call_s']:.1f} | "

@@ -660,18 +660,45 @@ def controller_qp_settings(iters: int = 50, **kw):
     halves the error against OSQP. The warm solve is dominated by its per-QP setup (scaling,
     factorisation, S = A K^-1 A^T), so the extra iterations cost less than their share suggests:
     on an H200 (session 7, closed-chain QPs, 16384) 1 iteration ran at 1.38M QPs/s and 50 at 1.00M,
-    so the setup is 72 % of the solve (BENCHMARKS.md). ρ stays at TSIDConfig.qp_rho = 0.01: ρ = 1e-3 looked better on the recorded
-    chain but gave residual spikes up to 7, and falls, in closed loop.
+    so the setup is 72 % of the solve (BENCHMARKS.md). ρ stays at TSIDConfig.qp_rho = 0.01: ρ = 1e-3
+    looked better on the recorded chain but gave residual spikes up to 7, and falls, in closed loop.
 
-    Equilibration: OSQP's 10 Ruiz steps per solve. `scaling=1, warm_scaling=True` (one step from
-    the last ms's scaling) made the open-chain env 8-19 % faster (1024-8192 envs) on an H100 with
-    the XLA backend, but the flat-ground closed-loop residual of the walk demo's full preset rose
-    from 7.6e-4 to 1.23e-3, above the 1e-3 target (BENCHMARKS.md, session 6): the scaling lags
-    for a few ms after each touchdown, when P jumps. The fused kernel (backend="pallas") made the
-    same env 13 % faster at 4096 envs with OSQP's scaling."""
+    The setup is made cheaper in two ways (both measured on an H100 in session 8, BENCHMARKS.md):
+    - Equilibration: one Ruiz step from the last ms's scaling (`scaling=1, warm_scaling=True`)
+      instead of OSQP's 10 from the identity; ten took 230 ns of the 931 ns per QP. With the
+      normal-force rows (session 6) it lifted the flat walk's residual from 7.6e-4 to 1.23e-3;
+      without them (the default since session 7) the flat walk of the full preset gave 5.7e-4 with
+      it alone and 4.8e-4 with the blocked inverse too (99.7 % success). It lags for a few ms
+      after each touchdown, when P jumps, and more solves fail OSQP's eps test on the dual
+      residual: 4.5 % of ms with it alone, 11 % with the blocked inverse too, against 1.1 % with
+      the blocked inverse and 10 steps.
+    - `triangular="auto"`: the blocked triangular inverse on a GPU (QPSettings.triangular).
+    Together: the open-chain env at 4096 went from 0.447 to 0.505 of bare physics, the QP from 101
+    to 76 ms per policy step. `backend="pallas"` (the fused kernel) takes no start scaling, so
+    QPSettings.with_backend restores 10 steps for it. The tick solve (first ms after each policy
+    tick, EnvConfig.qp_tick) keeps OSQP's 10 steps from the identity: tick_qp_settings."""
     from mjx_loco.qp import QPSettings
     kw.setdefault("polish_rounds", 0)
+    kw.setdefault("scaling", 1)
+    kw.setdefault("warm_scaling", True)
+    kw.setdefault("triangular", "auto")
     return QPSettings.warm(iters, **kw)
+
+
+def tick_qp_settings(qp, iters: int = 150):
+    """The solve of the first ms after each policy tick (EnvConfig.qp_tick): `qp` with `iters`
+    iterations and, when `qp` warm-starts its equilibration, OSQP's full one (10 Ruiz steps from
+    the identity) instead. Why: the new action moves the references there, so that ms gets more
+    iterations (EnvConfig.qp_tick has the numbers); with a warm-started one-step scaling those
+    iterations helped less (on tests/test_env.py's flat state, 300 of them lowered the policy
+    step's mean residual by 19 % against 40 % with OSQP's scaling), and a full equilibration once
+    per tick (33 Hz, 1 ms of 30) also stops the warm-started scaling from drifting. The session-8
+    GPU runs of the warm-started scaling (BENCHMARKS.md, docs/RESULTS.md) had the tick solve
+    warm-started too; this came after them and was checked on the CPU only."""
+    import dataclasses
+    if qp.warm_scaling:
+        return dataclasses.replace(qp, iters=iters, scaling=10, warm_scaling=False)
+    return dataclasses.replace(qp, iters=iters)
 
 
 def reset_qp_settings(**kw):

@@ -83,7 +83,8 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 
 # QPSettings.backend values: XLA ops, the fused Pallas kernel (qp/fused.py), or pallas on a GPU when allowed
 BACKENDS = ("xla", "pallas", "auto")
-TRIANGULAR = ("trsm", "blocked")   # QPSettings.triangular
+TRIANGULAR = ("trsm", "blocked", "auto")   # QPSettings.triangular
+LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -118,9 +119,9 @@ class QPSettings:
     # leaves the QP's solution unchanged; only conditioning depends on it. For a QP that changes
     # little between calls (the 1 kHz loop), one step from the last call's scaling stays near
     # the Ruiz fixed point at a tenth of the passes over P and A, except for a few calls after a
-    # jump in P (a touchdown): in the closed loop that cost accuracy, so it is off by default
-    # (control.tsid.controller_qp_settings has the numbers). A warm start without a scaling
-    # starts from the identity. XLA backend only.
+    # jump in P (a touchdown). Off here (a cold solve has nothing to start from); the controller
+    # turns it on with scaling=1 (control.tsid.controller_qp_settings has the closed-loop
+    # numbers). A warm start without a scaling starts from the identity. XLA backend only.
     warm_scaling: bool = False
     rho_updates: Tuple[int, ...] = (50, 100, 150, 200, 300, 400, 600, 800, 1000)  # ρ re-estimated (refactors K)
     eps_abs: float = 1e-3            # only for FLAG_NOT_CONVERGED (OSQP defaults)
@@ -136,9 +137,12 @@ class QPSettings:
     # How _factor gets L⁻¹ and L⁻¹Aᵀ from L = chol(K): "trsm" (one batched triangular solve for
     # [Aᵀ, I], jax.scipy.linalg.solve_triangular) or "blocked" (L⁻¹ by recursive 2×2 blocking with
     # batched matmuls, `tri_inv_blocked`, then L⁻¹Aᵀ as one matmul). Same algebra; the same cold
-    # accuracy in the tests. Experimental: on the CPU (session 7, BENCHMARKS.md) it was slower and
-    # left more warm solves unconverged (426 against 356 of 1024); it exists to be timed on a GPU
-    # (experiments/setup_breakdown.py), where it has not run yet.
+    # accuracy in the tests. "auto": blocked on a GPU, trsm elsewhere. Why: on an H100 (session 8,
+    # experiments/setup_breakdown.py, 16384 closed-chain QPs) the two products took 116 ns per QP
+    # blocked against 240 trsm, and the warm 50-iteration solve 814 against 931 ns; on the CPU
+    # blocked was slower (43 against 33 ms as a stage, session 7) and costs ~3 s more compile per
+    # solve program (BENCHMARKS.md). The default stays trsm so that the cold default is one program
+    # everywhere; the controller's settings use "auto" (control.tsid.controller_qp_settings).
     triangular: str = "trsm"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
@@ -146,10 +150,18 @@ class QPSettings:
     # The default is "xla" (the controller's too). On an H100 in session 6 the kernel ran the
     # open-chain env 13 % faster than XLA with the same residuals; on an H200 in session 7, without
     # the normal rows, it tied on the open chain and ran the closed chain (the env default, m = 58)
-    # 7 % faster, with twice XLA's median closed-loop residual (BENCHMARKS.md). No whole walk has
-    # run on it.
+    # 7 % faster, with twice XLA's median closed-loop residual (BENCHMARKS.md). On an H100 in
+    # session 8 it walked the 1024 flat envs as well as XLA, but ran the env 2 % slower than XLA
+    # with 10 Ruiz steps, and it cannot take the warm-started scaling the controller now uses.
     backend: str = "xla"
-    # Triton warps per program of the fused kernel (speed only). 16: on an H100, 16384 random
+    # How the XLA backend runs its ADMM iterations: "xla" (a fori_loop of batched ops, which
+    # streams S from HBM every iteration) or "pallas" (one kernel per QP that keeps S, L⁻¹Aᵀ and
+    # L⁻¹ on chip for all iterations: qp/fused.py loop_call; float32, and no ρ update inside the
+    # iteration budget, i.e. the warm setting; interpreted off the GPU). "auto": pallas on a GPU
+    # when allowed, else xla. The setup (scaling, factorisation) stays XLA's either way, so it
+    # works with warm_scaling. Experimental: not yet run on a GPU, hence not the default.
+    loop: str = "xla"
+    # Triton warps per program of the fused kernels (speed only). 16: on an H100, 16384 random
     # n 42 / m 58 QPs at 50 iterations ran at 0.31M, 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32
     # (experiments/fused_quick.py, docs/bench/h100-s6/).
     pallas_warps: int = 16
@@ -207,6 +219,11 @@ class QPSettings:
             bad(f"QPSettings.triangular={self.triangular!r}; allowed: {', '.join(TRIANGULAR)}")
         if self.backend not in BACKENDS:
             bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
+        if self.loop not in LOOPS:
+            bad(f"QPSettings.loop={self.loop!r}; allowed: {', '.join(LOOPS)}")
+        if self.loop == "pallas" and any(k < self.iters for k in self.rho_updates):
+            bad(f"QPSettings.loop='pallas' runs no ρ update; got rho_updates={self.rho_updates!r} within "
+                f"iters={self.iters} (use rho_updates=(), as QPSettings.warm does, or loop='auto')")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
         if self.backend == "pallas":
@@ -361,7 +378,7 @@ def tri_inv_blocked(L, leaf: int = 8):
     blocking: [[L11, 0], [L21, L22]]⁻¹ = [[X11, 0], [-X22 L21 X11, X22]] with Xii = Lii⁻¹, down
     to leaves of at most `leaf` rows solved by unrolled forward substitution. Everything above
     the leaves is batched matmuls (HIGHEST precision: TF32 would wreck it), which a GPU may run
-    better than a batched triangular solve of tiny systems (not yet measured). Blocked triangular
+    better than a batched triangular solve of tiny systems (on an H100, 2x: QPSettings.triangular). Blocked triangular
     inversion has the forward-substitution error bound up to a constant (Du Croz & Higham 1992)."""
     k = L.shape[-1]
     if k <= leaf:
@@ -411,6 +428,9 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
     # on the GPU than batched trsm of vectors, and each trsm costs ~1 s of CPU compile time).
     m = A.shape[-2]
+    if triangular == "auto":
+        from mjx_loco._compat import on_gpu
+        triangular = "blocked" if on_gpu() else "trsm"
     if triangular == "blocked":
         Linv = tri_inv_blocked(L)
         Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
@@ -556,9 +576,14 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             return (rho_update if is_rho else prox)(F, rho, rho_vec, fbad)
         return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
 
-    if segs:
-        z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
     rest = segs[1:]
+    if segs and _use_loop_kernel(settings, dtype, bounds):
+        from mjx_loco.qp import fused
+        z, y, y_prev, b = fused.loop_call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
+        F = F.replace(b=b)
+        rest = []
+    elif segs:
+        z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
     if len(rest) > 1 and len({k for _, k in rest}) == 1:
         # Equal segments (the default schedule): one compiled segment in a loop, the ρ updates
         # chosen by lax.cond. Unrolling all of them costs ~1 s of CPU compile per factorisation.
@@ -727,6 +752,19 @@ def _use_fused(settings, dtype) -> bool:
             raise UsageError(f"QPSettings.backend='pallas' cannot run {why}; use backend='xla' or 'auto'")
         return True
     return why is None and jax.default_backend() == "gpu"     # auto
+
+
+def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:
+    """QPSettings.loop: run the iterations as qp/fused.py's loop kernel?"""
+    if settings.loop == "xla":
+        return False
+    ok = not rho_bounds and jnp.dtype(dtype) == jnp.float32
+    if settings.loop == "pallas":
+        if not ok:
+            raise UsageError(f"QPSettings.loop='pallas' needs float32 and no ρ update within the iterations; "
+                             f"got dtype {jnp.dtype(dtype).name}, ρ updates at {list(rho_bounds)}; use loop='auto'")
+        return True
+    return ok and jax.default_backend() == "gpu"     # auto
 
 
 def _solve_fused_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=None):

@@ -38,7 +38,10 @@ the setup (Ruiz, Cholesky, L⁻¹, S), the serial loops above. In the closed-cha
 is 7 % faster than XLA, with twice XLA's median closed-loop residual. Not the default
 (`QPSettings.backend` is "xla"): no whole walk has run on it. After those runs the kernel took the
 XLA path's one-pass equilibration and computes L⁻¹Aᵀ by substitution (more accurate on the CPU,
-BENCHMARKS.md "CPU, seventh session"); its GPU speed since is unmeasured.
+BENCHMARKS.md "CPU, seventh session"). Session 8 (H100, docs/bench/h100-s8/): 0.94-0.96M QPs/s
+on the closed-chain QPs at 16384, level with XLA's triangular-solve program and 16 % behind its
+blocked-inverse one; the first whole walk on it (1024 flat envs, 9 s) succeeded in 99.7 % with the
+lowest residual of the settings tried (2.7e-4), but the open-chain env ran 2 % slower than XLA.
 `python -m mjx_loco.bench.qp` times it next to the XLA program (rows "fused-wK");
 `experiments/fused_quick.py` is a one-minute check that needs no wheels.
 """
@@ -315,9 +318,31 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     st_ref[...] = st
 
 
+def _pad(a, shape, value=0.0):
+    """Zero-pad (or `value`-pad) the trailing axes of a batch to the kernel's tile `shape`, as float32."""
+    widths = [(0, 0)] + [(0, s - d) for s, d in zip(shape, a.shape[1:])]
+    a = a.astype(jnp.float32)
+    return jnp.pad(a, widths, constant_values=value) if any(w for _, w in widths) else a
+
+
 @functools.lru_cache(maxsize=None)
 def _has_gpu_backend() -> bool:
     return jax.default_backend() == "gpu"
+
+
+def _program_specs(settings, interpret):
+    """One program per QP: (interpret, vector BlockSpec, matrix BlockSpec, pallas_call kwargs)."""
+    from jax.experimental import pallas as pl
+
+    if interpret is None:
+        interpret = not _has_gpu_backend()
+    vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))            # noqa: E731
+    mat = lambda r, c: pl.BlockSpec((None, r, c), lambda i: (i, 0, 0))   # noqa: E731
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+        kw["compiler_params"] = plt.CompilerParams(num_warps=settings.pallas_warps, num_stages=1)
+    return interpret, vec, mat, kw
 
 
 def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=None):
@@ -335,21 +360,10 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
     big = jnp.float32(settings.inf_bound)
     f32 = jnp.float32
 
-    def pad(a, shape, value=0.0):
-        widths = [(0, 0)] + [(0, s - d) for s, d in zip(shape, a.shape[1:])]
-        return jnp.pad(a.astype(f32), widths, constant_values=value) if any(w for _, w in widths) else a.astype(f32)
-
-    args = (pad(P, (N, N)), pad(q, (N,)), pad(A, (M, N)), pad(l, (M,), -big), pad(u, (M,), big),
-            pad(wx, (N,)), pad(wz, (M,)), pad(wy, (M,)),
+    args = (_pad(P, (N, N)), _pad(q, (N,)), _pad(A, (M, N)), _pad(l, (M,), -big), _pad(u, (M,), big),
+            _pad(wx, (N,)), _pad(wz, (M,)), _pad(wy, (M,)),
             jnp.broadcast_to(rho.astype(f32)[:, None], (Bn, _NSTAT)))
-    if interpret is None:
-        interpret = not _has_gpu_backend()
-    vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))            # noqa: E731
-    mat = lambda r, c: pl.BlockSpec((None, r, c), lambda i: (i, 0, 0))   # noqa: E731
-    kw = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plt
-        kw["compiler_params"] = plt.CompilerParams(num_warps=settings.pallas_warps, num_stages=1)
+    interpret, vec, mat, kw = _program_specs(settings, interpret)
     # the kernel reads its static numbers off the (frozen) settings, with the resolved cond cap
     kernel = functools.partial(_kernel, n=n, m=m, cfg=dataclasses.replace(settings, max_cond=float(max_cond)))
     x, z, y, st = pl.pallas_call(
@@ -364,3 +378,96 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
         **kw,
     )(*args)
     return x[:, :n], z[:, :m], y[:, :m], st
+
+
+# ------------------------------------------------------------------------------------------
+# The ADMM iterations alone as one kernel per QP (QPSettings.loop="pallas").
+#
+# Why: on an H100 (session 8, BENCHMARKS.md) XLA's setup stages are fast batched ops, but its
+# 50-iteration loop takes 361 ns per QP: each iteration is a launch chain that streams S
+# (15.3 kB at m = 58) from HBM, 2.1 TB/s. The whole-solve kernel above keeps S on chip and took
+# 2.6 ns per QP-iteration against XLA's 5.6 on the H200 (session 7, by iteration count), but its
+# serial setup loops make it no faster overall. This kernel takes the XLA setup's products
+# (S, L⁻¹Aᵀ, L⁻¹, c, b) and runs only the loop, with the same proximal refreshes: one read of
+# ~35 kB per QP, then arithmetic. Prediction before timing: ~130-190 ns per QP for 50 iterations
+# (H100), so ~170 ns saved of the controller's ~600. Not yet run on a GPU.
+
+def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
+                 zo_ref, yo_ref, ypo_ref, bo_ref, *, iters, prox_every, alpha):
+    S, Bt, X = S_ref[...], Bt_ref[...], X_ref[...]
+    qs, b = qs_ref[...], b_ref[...]
+    z, y = z_ref[...], y_ref[...]
+    rho_vec, ls, us = rv_ref[...], l_ref[...], u_ref[...]
+    sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
+    inv_rho = 1.0 / rho_vec
+
+    def mv(Mat, v):          # Mat @ v  (contract the last axis)
+        return jnp.sum(Mat * v[None, :], axis=1)
+
+    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
+        return jnp.sum(Mat * v[:, None], axis=0)
+
+    def it(_, c):            # admm._admm_loop's body
+        z, y, _yp, b, cvec = c
+        zt = mv(S, rho_vec * z - y) + cvec
+        v = alpha * zt + (1.0 - alpha) * z
+        zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
+        return zn, y + rho_vec * (v - zn), y, b, cvec
+
+    def refresh(c):          # admm._solve_flat's prox refresh: x_c = x̃(w), b = L⁻¹(q - σ x_c)
+        z, y, yp, b, _ = c
+        xc = mtv(X, mv(Bt, rho_vec * z - y) - b)
+        b = mv(X, qs - sig * xc)
+        return z, y, yp, b, -mtv(Bt, b)
+
+    carry = (z, y, y, b, -mtv(Bt, b))
+    seg = prox_every if prox_every > 0 else max(iters, 1)
+    first = min(seg, iters)
+    n_full, rest = divmod(iters - first, seg)
+    if first:
+        carry = jax.lax.fori_loop(0, first, it, carry)
+    if n_full:
+        carry = jax.lax.fori_loop(0, n_full, lambda _, c: jax.lax.fori_loop(0, seg, it, refresh(c)), carry)
+    if rest:
+        carry = jax.lax.fori_loop(0, rest, it, refresh(carry))
+    z, y, y_prev, b, _ = carry
+    zo_ref[...] = z
+    yo_ref[...] = y
+    ypo_ref[...] = y_prev
+    bo_ref[...] = b
+
+
+def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpret=None):
+    """`settings.iters` ADMM iterations (with the proximal refresh every `prox_every`, no ρ
+    updates) on flat float32 batches of admm._factor's products: S (B,m,m), Bt = L⁻¹Aᵀ (B,n,m),
+    Linv (B,n,n), the scaled q (B,n), b (B,n), the scaled iterate z, y (B,m), rho_vec, ls, us
+    (B,m), σ (B,). Returns (z, y, y_prev, b), as admm._solve_flat's loop leaves them.
+    `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = qs.shape
+    m = ls.shape[-1]
+    N, M = padded_sizes(n, m)
+    f32 = jnp.float32
+    big = float(settings.inf_bound)
+
+    # padded rows: free (±big), ρ = 1, S = 0 there, so their z and y stay 0; padded columns: 0
+    args = (_pad(S, (M, M)), _pad(Bt, (N, M)), _pad(Linv, (N, N)), _pad(qs, (N,)), _pad(b, (N,)),
+            _pad(z, (M,)), _pad(y, (M,)), _pad(rho_vec, (M,), 1.0), _pad(ls, (M,), -big), _pad(us, (M,), big),
+            jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)))
+    interpret, vec, mat, kw = _program_specs(settings, interpret)
+    kernel = functools.partial(_loop_kernel, iters=int(settings.iters), prox_every=int(settings.prox_every),
+                               alpha=float(settings.alpha))
+    zo, yo, ypo, bo = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, M), f32),
+                   jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, N), f32)),
+        grid=(Bn,),
+        in_specs=[mat(M, M), mat(N, M), mat(N, N), vec(N), vec(N), vec(M), vec(M), vec(M), vec(M), vec(M),
+                  vec(_NSTAT)],
+        out_specs=(vec(M), vec(M), vec(M), vec(N)),
+        interpret=interpret,
+        name="mjx_loco_qp_loop",
+        **kw,
+    )(*args)
+    return zo[:, :m], yo[:, :m], ypo[:, :m], bo[:, :n]
