@@ -182,9 +182,10 @@ class EnvConfig:
                 warm_scaling: Optional[bool] = None, triangular: Optional[str] = None,
                 loop: Optional[str] = None) -> "EnvConfig":
         """A copy with the per-ms solve's settings changed; the tick solve (`qp_tick`) follows
-        `qp` in everything but its iteration count and equilibration (tsid.tick_qp_settings). tick_iters = 0 drops the separate tick solve
-        (that ms then uses `qp`). ruiz / warm_scaling / triangular / loop set QPSettings.scaling /
-        .warm_scaling / .triangular / .loop. One-line UsageError on bad values."""
+        `qp` in everything but its iteration count and equilibration (tsid.tick_qp_settings).
+        tick_iters = 0 drops the separate tick solve (that ms then uses `qp`). ruiz / warm_scaling /
+        triangular / loop set QPSettings.scaling / .warm_scaling / .triangular / .loop. One-line
+        UsageError on bad values."""
         check(iters is None or (isinstance(iters, int) and iters >= 0), f"qp iters {iters!r} must be an int >= 0")
         check(tick_iters is None or (isinstance(tick_iters, int) and tick_iters >= 0),
               f"qp tick iters {tick_iters!r} must be an int >= 0 (0 = as every ms)")

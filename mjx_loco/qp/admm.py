@@ -377,9 +377,10 @@ def tri_inv_blocked(L, leaf: int = 8):
     """Inverse of a batch of lower-triangular matrices L (B, k, k), any k, by recursive 2×2
     blocking: [[L11, 0], [L21, L22]]⁻¹ = [[X11, 0], [-X22 L21 X11, X22]] with Xii = Lii⁻¹, down
     to leaves of at most `leaf` rows solved by unrolled forward substitution. Everything above
-    the leaves is batched matmuls (HIGHEST precision: TF32 would wreck it), which a GPU may run
-    better than a batched triangular solve of tiny systems (on an H100, 2x: QPSettings.triangular). Blocked triangular
-    inversion has the forward-substitution error bound up to a constant (Du Croz & Higham 1992)."""
+    the leaves is batched matmuls (HIGHEST precision: TF32 would wreck it), which a GPU runs
+    better than a batched triangular solve of tiny systems (2x on an H100: QPSettings.triangular).
+    Blocked triangular inversion has the forward-substitution error bound up to a constant
+    (Du Croz & Higham 1992)."""
     k = L.shape[-1]
     if k <= leaf:
         eye = jnp.eye(k, dtype=L.dtype)

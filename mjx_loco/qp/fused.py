@@ -106,6 +106,46 @@ def _amax(v):
     return jnp.max(jnp.abs(v))
 
 
+def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha):
+    """Inside a kernel: `iters` condensed ADMM iterations (admm._admm_loop's body) in segments of
+    `prox_every`, each later segment after a proximal-centre refresh (admm._solve_flat's prox:
+    x_c = x̃(ρz - y), b = L⁻¹(q - σ x_c), c = -(L⁻¹Aᵀ)ᵀ b), as the XLA path schedules them.
+    X = L⁻¹, Bt = L⁻¹Aᵀ, S = Btᵀ Bt. Returns (z, y, y_prev, b)."""
+    inv_rho = 1.0 / rho_vec
+
+    def mv(Mat, v):          # Mat @ v  (contract the last axis)
+        return jnp.sum(Mat * v[None, :], axis=1)
+
+    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
+        return jnp.sum(Mat * v[:, None], axis=0)
+
+    def it(_, c):
+        z, y, _yp, b, cvec = c
+        zt = mv(S, rho_vec * z - y) + cvec
+        v = alpha * zt + (1.0 - alpha) * z
+        zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
+        return zn, y + rho_vec * (v - zn), y, b, cvec
+
+    def refresh(c):
+        z, y, yp, b, _ = c
+        xc = mtv(X, mv(Bt, rho_vec * z - y) - b)
+        b = mv(X, qs - sig * xc)
+        return z, y, yp, b, -mtv(Bt, b)
+
+    carry = (z, y, y, b, -mtv(Bt, b))
+    seg = prox_every if prox_every > 0 else max(iters, 1)
+    first = min(seg, iters)
+    n_full, rest = divmod(iters - first, seg)
+    if first:
+        carry = jax.lax.fori_loop(0, first, it, carry)
+    if n_full:
+        carry = jax.lax.fori_loop(0, n_full, lambda _, c: jax.lax.fori_loop(0, seg, it, refresh(c)), carry)
+    if rest:
+        carry = jax.lax.fori_loop(0, rest, it, refresh(carry))
+    z, y, y_prev, b, _ = carry
+    return z, y, y_prev, b
+
+
 def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
             x_ref, z_ref, y_ref, st_ref, *, n, m, cfg):
     from mjx_loco.qp import admm as _a   # constants only (no cycle at import time)
@@ -243,34 +283,9 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
         return mtv(X, mv(Bt, w) - b)
 
     # --- ADMM (admm._admm_loop), segments separated by proximal-centre refreshes ----------
-    alpha = cfg.alpha
-    inv_rho = 1.0 / rho_vec
-
-    def it(_, c):
-        z, y, _yp, b, cvec = c
-        zt = mv(S, rho_vec * z - y) + cvec
-        v = alpha * zt + (1.0 - alpha) * z
-        zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
-        return zn, y + rho_vec * (v - zn), y, b, cvec
-
-    b, cvec = set_q(xc)
-    carry = (z, y, y, b, cvec)
-    seg = cfg.prox_every if cfg.prox_every > 0 else max(cfg.iters, 1)
-    first = min(seg, cfg.iters)
-    n_full, rest = divmod(cfg.iters - first, seg)
-    if first:
-        carry = jax.lax.fori_loop(0, first, it, carry)
-
-    def refresh(c):
-        z, y, yp, b, _ = c
-        b, cvec = set_q(x_from_w(rho_vec * z - y, b))
-        return z, y, yp, b, cvec
-
-    if n_full:
-        carry = jax.lax.fori_loop(0, n_full, lambda _, c: jax.lax.fori_loop(0, seg, it, refresh(c)), carry)
-    if rest:
-        carry = jax.lax.fori_loop(0, rest, it, refresh(carry))
-    z, y, y_prev, b, _ = carry
+    b, _ = set_q(xc)
+    z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b,
+                                cfg.iters, cfg.prox_every, cfg.alpha)
     xs = x_from_w(rho_vec * z - y, b)
 
     # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) --------
@@ -399,38 +414,7 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_re
     z, y = z_ref[...], y_ref[...]
     rho_vec, ls, us = rv_ref[...], l_ref[...], u_ref[...]
     sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
-    inv_rho = 1.0 / rho_vec
-
-    def mv(Mat, v):          # Mat @ v  (contract the last axis)
-        return jnp.sum(Mat * v[None, :], axis=1)
-
-    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
-        return jnp.sum(Mat * v[:, None], axis=0)
-
-    def it(_, c):            # admm._admm_loop's body
-        z, y, _yp, b, cvec = c
-        zt = mv(S, rho_vec * z - y) + cvec
-        v = alpha * zt + (1.0 - alpha) * z
-        zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
-        return zn, y + rho_vec * (v - zn), y, b, cvec
-
-    def refresh(c):          # admm._solve_flat's prox refresh: x_c = x̃(w), b = L⁻¹(q - σ x_c)
-        z, y, yp, b, _ = c
-        xc = mtv(X, mv(Bt, rho_vec * z - y) - b)
-        b = mv(X, qs - sig * xc)
-        return z, y, yp, b, -mtv(Bt, b)
-
-    carry = (z, y, y, b, -mtv(Bt, b))
-    seg = prox_every if prox_every > 0 else max(iters, 1)
-    first = min(seg, iters)
-    n_full, rest = divmod(iters - first, seg)
-    if first:
-        carry = jax.lax.fori_loop(0, first, it, carry)
-    if n_full:
-        carry = jax.lax.fori_loop(0, n_full, lambda _, c: jax.lax.fori_loop(0, seg, it, refresh(c)), carry)
-    if rest:
-        carry = jax.lax.fori_loop(0, rest, it, refresh(carry))
-    z, y, y_prev, b, _ = carry
+    z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha)
     zo_ref[...] = z
     yo_ref[...] = y
     ypo_ref[...] = y_prev

@@ -1,0 +1,916 @@
+"""Batched, fixed-iteration, OSQP-style ADMM for small dense QPs (the TSID solver).
+
+Problem (OSQP form, Stellato et al. 2020, eq. (1)), for every QP of a batch:
+
+    minimise   1/2 x^T P x + q^T x
+    subject to l <= A x <= u
+
+Shapes: P (..., n, n), q (..., n), A (..., m, n), l and u (..., m); the leading
+axes are batch axes (broadcast against each other). Bounds may be +-inf; a row
+with l == u is an equality.
+
+Algorithm: OSQP's ADMM (Stellato et al. 2020, Algorithm 1) with ρ per row
+(equality rows ρ_eq = 1e3·ρ, free rows RHO_MIN) and over-relaxation α. In its
+*condensed* form: because the x-update is linear in (z, y),
+
+    x̃  = K^-1 (-q + A^T (ρ∘z - y)),          K = P + σI + A^T diag(ρ) A
+    z̃  = A x̃ = S (ρ∘z - y) + c,              S = A K^-1 A^T,  c = -A K^-1 q
+    v   = α z̃ + (1-α) z
+    z⁺  = Π_[l,u](v + y/ρ)
+    y⁺  = y + ρ∘(v - z⁺)
+
+so one iteration is a single m×m matvec plus elementwise work. K is factored
+once per QP (and once more at each ρ update); S, c and L^-1 are formed then.
+OSQP's x-update also has σ·x^k on its right-hand side; the condensed loop
+carries no x, so it uses a lagged proximal centre x_c (q_eff = q - σ x_c),
+refreshed every `prox_every` iterations, at each ρ update, and taken from the
+warm start's x. The fixed point is therefore the QP's own solution. (Dropping
+the term instead solves P + σI, whose bias is large on the TSID QPs: after
+scaling their force block has eigenvalues near σ.)
+
+After the iterations, optional polishing (OSQP section 4.2, static-shaped, with
+primal-dual active-set rounds, see `_polish`) gives the accuracy of the cold
+default; the controller's warm-started setting skips it.
+
+Also as OSQP: modified Ruiz equilibration of the KKT matrix plus cost scaling
+(`scaling` iterations), and ρ adaptation at fixed iterations (`rho_updates`;
+OSQP's rule ρ ← ρ·sqrt(r_prim_rel / r_dual_rel)), which keeps every shape
+static so the whole solve is one jit-able, vmap-free batched program.
+
+Robustness: inputs are sanitised (non-finite P, q, A entries -> 0; NaN bounds ->
+free), bounds are clipped to ±`inf_bound`, a failed factorisation is replaced by
+a diagonal one, and outputs are made finite. Each case sets a bit in
+`QPSolution.flags`; nothing returned is ever NaN or inf.
+
+All matrix products use precision=HIGHEST: JAX's default float32 matmul on NVIDIA
+GPUs is TF32, which destroys ADMM accuracy (see shared/notes/platform.md).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_loco.common import UsageError
+
+HIGHEST = jax.lax.Precision.HIGHEST
+
+# OSQP constants (osqp/include/constants.h)
+RHO_MIN = 1e-6          # ρ of free rows (both bounds infinite)
+RHO_MAX = 1e6
+RHO_TOL = 1e-4          # u - l below this (scaled) => equality row
+MIN_SCALING = 1e-4
+MAX_SCALING = 1e4
+DIVISION_TOL = 1e-30
+_TINY = 1e-30           # |v| below this is flushed to 0 before LAPACK calls (subnormals)
+
+# Bits of QPSolution.flags
+FLAG_NONFINITE_INPUT = 1     # NaN/inf in P, q or A, or NaN in l/u: replaced (entries -> 0, NaN bound -> free)
+FLAG_BOUNDS_INVERTED = 2     # some row has l > u: the QP is infeasible by its bounds alone
+FLAG_FACTOR_FAILED = 4       # K was not numerically positive definite (non-convex P, overflow): replaced
+FLAG_NONFINITE_OUTPUT = 8    # an iterate overflowed; returned values were zeroed / clipped
+FLAG_NOT_CONVERGED = 16      # residuals above eps_abs + eps_rel * scale (OSQP's termination test)
+FLAG_PRIMAL_INFEASIBLE = 32  # the last y step is a primal infeasibility certificate (OSQP's test)
+FLAG_POLISHED = 64           # informational: the polished solution was accepted (settings.polish_rounds > 0)
+# Flags that mean "x is not a solution of the QP that was asked".
+FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
+                | FLAG_NONFINITE_OUTPUT | FLAG_PRIMAL_INFEASIBLE)
+
+
+# QPSettings.backend values: XLA ops, the fused Pallas kernel (qp/fused.py), or pallas on a GPU when allowed
+BACKENDS = ("xla", "pallas", "auto")
+TRIANGULAR = ("trsm", "blocked", "auto")   # QPSettings.triangular
+LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
+
+@dataclasses.dataclass(frozen=True)
+class QPSettings:
+    """Solver settings. Hashable: `solve` treats them as static (one compile per settings).
+
+    The defaults are the cold-start setting: they meet the issue's float32 accuracy target on
+    the TSID-shaped QPs of tsid_like (tests/test_qp.py::test_tsid_cold_default_accuracy).
+    Why they differ from OSQP's: those QPs are badly scaled (forces in N next to accelerations,
+    a force regulariser of ~1e-3), so after Ruiz + cost scaling the force block of P has
+    eigenvalues near σ = 1e-6. ADMM alone converges slowly along those flat directions, so
+    accuracy comes from polishing (an active-set KKT solve) seeded by ADMM: a smaller initial ρ
+    (1e-2; OSQP's 0.1 + its ρ rule converged worse on them) with five ρ re-estimations and
+    1200 iterations to recover on other QPs (random box-constrained ones need ρ ~ 0.4 and
+    200 iterations left too many with a wrong active set; on the controller's own QPs in single
+    support, whose swing-leg directions are flat, 400 and 800 iterations left the p99 error
+    above 1e-2 in tests/test_qp_controller.py's draw), six polishing rounds
+    (primal-dual active-set updates) and ten refinement steps (δ = 1e-6 is also near those
+    eigenvalues, so OSQP's 3 steps leave a visible bias).
+    """
+    iters: int = 1200                # total ADMM iterations (fixed; no early exit)
+    rho: float = 1e-2                # initial ρ of inequality rows (scaled problem); OSQP: 0.1 (see below)
+    sigma: float = 1e-6              # proximal regularisation of K (scaled problem); OSQP default
+    # cap on cond(K) (σ is raised per QP to reach it, see _factor); None = 1e6 in float32
+    # (error of S ~ ε·cond ≈ 0.06, far from the divergence at 2/α - 1), 1e12 in float64
+    max_cond: Optional[float] = None
+    alpha: float = 1.6               # over-relaxation; OSQP default
+    rho_eq_scale: float = 1e3        # ρ_eq = rho_eq_scale·ρ on equality rows; OSQP's RHO_EQ_OVER_RHO_INEQ
+    rho_min: float = RHO_MIN         # ρ of free rows
+    scaling: int = 10                # Ruiz equilibration iterations (0 = off); OSQP default 10
+    # Start the equilibration from the warm start's scaling (QPSolution.scale_d/e/c) instead of
+    # the identity, then run `scaling` Ruiz steps from there. Any positive diagonal scaling
+    # leaves the QP's solution unchanged; only conditioning depends on it. For a QP that changes
+    # little between calls (the 1 kHz loop), one step from the last call's scaling stays near
+    # the Ruiz fixed point at a tenth of the passes over P and A, except for a few calls after a
+    # jump in P (a touchdown). Off here (a cold solve has nothing to start from); the controller
+    # turns it on with scaling=1 (control.tsid.controller_qp_settings has the closed-loop
+    # numbers). A warm start without a scaling starts from the identity. XLA backend only.
+    warm_scaling: bool = False
+    rho_updates: Tuple[int, ...] = (50, 100, 150, 200, 300, 400, 600, 800, 1000)  # ρ re-estimated (refactors K)
+    eps_abs: float = 1e-3            # only for FLAG_NOT_CONVERGED (OSQP defaults)
+    eps_rel: float = 1e-3
+    eps_prim_inf: float = 1e-4       # only for FLAG_PRIMAL_INFEASIBLE (OSQP default)
+    inf_bound: float = 1e20          # |bound| >= this is infinite; all bounds are clipped to it
+    polish_rounds: int = 6           # polishing solves (one (n+m)² KKT LU each; 0 = off), see _polish
+    polish_delta: float = 1e-6       # KKT regularisation δ of polishing (scaled problem); OSQP default
+    polish_refine: int = 10          # iterative-refinement steps of polishing (OSQP: 3), see below
+    prox_every: int = 25             # refresh the proximal centre every k iterations (0 = only at ρ updates)
+    unroll: int = 1                  # lax.fori_loop unroll factor (speed only)
+    matvec: str = "einsum"           # "einsum" (batched dot) or "reduce" (multiply + sum); speed only
+    # How _factor gets L⁻¹ and L⁻¹Aᵀ from L = chol(K): "trsm" (one batched triangular solve for
+    # [Aᵀ, I], jax.scipy.linalg.solve_triangular) or "blocked" (L⁻¹ by recursive 2×2 blocking with
+    # batched matmuls, `tri_inv_blocked`, then L⁻¹Aᵀ as one matmul). Same algebra; the same cold
+    # accuracy in the tests. "auto": blocked on a GPU, trsm elsewhere. Why: on an H100 (session 8,
+    # experiments/setup_breakdown.py, 16384 closed-chain QPs) the two products took 116 ns per QP
+    # blocked against 240 trsm, and the warm 50-iteration solve 814 against 931 ns; on the CPU
+    # blocked was slower (43 against 33 ms as a stage, session 7) and costs ~3 s more compile per
+    # solve program (BENCHMARKS.md). The default stays trsm so that the cold default is one program
+    # everywhere; the controller's settings use "auto" (control.tsid.controller_qp_settings).
+    triangular: str = "trsm"
+    # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
+    # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
+    # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
+    # The default is "xla" (the controller's too). On an H100 in session 6 the kernel ran the
+    # open-chain env 13 % faster than XLA with the same residuals; on an H200 in session 7, without
+    # the normal rows, it tied on the open chain and ran the closed chain (the env default, m = 58)
+    # 7 % faster, with twice XLA's median closed-loop residual (BENCHMARKS.md). On an H100 in
+    # session 8 it walked the 1024 flat envs as well as XLA, but ran the env 2 % slower than XLA
+    # with 10 Ruiz steps, and it cannot take the warm-started scaling the controller now uses.
+    backend: str = "xla"
+    # How the XLA backend runs its ADMM iterations: "xla" (a fori_loop of batched ops, which
+    # streams S from HBM every iteration) or "pallas" (one kernel per QP that keeps S, L⁻¹Aᵀ and
+    # L⁻¹ on chip for all iterations: qp/fused.py loop_call; float32, and no ρ update inside the
+    # iteration budget, i.e. the warm setting; interpreted off the GPU). "auto": pallas on a GPU
+    # when allowed, else xla. The setup (scaling, factorisation) stays XLA's either way, so it
+    # works with warm_scaling. Experimental: not yet run on a GPU, hence not the default.
+    loop: str = "xla"
+    # Triton warps per program of the fused kernels (speed only). 16: on an H100, 16384 random
+    # n 42 / m 58 QPs at 50 iterations ran at 0.31M, 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32
+    # (experiments/fused_quick.py, docs/bench/h100-s6/).
+    pallas_warps: int = 16
+
+    @staticmethod
+    def warm(iters: int = 25, **kw) -> "QPSettings":
+        """The controller's warm-start setting: few iterations, no ρ update, no polishing.
+
+        Pass the previous QPSolution as `warm=`: its (z, y) and its adapted ρ are
+        reused, so no ρ re-estimation is needed.
+        """
+        kw.setdefault("rho_updates", ())
+        kw.setdefault("polish_rounds", 0)
+        return QPSettings(iters=iters, **kw)
+
+    def with_backend(self, backend: str) -> "QPSettings":
+        """A copy on `backend`. The fused kernel takes no start scaling, so moving a
+        warm_scaling setting to "pallas"/"auto" restores OSQP's equilibration (10 steps from the
+        identity), which the kernel does in registers: 13 % of its operation count
+        (bench.qp.fused_floor) and no extra memory traffic."""
+        kw = {"backend": backend}
+        if backend != "xla" and self.warm_scaling:
+            kw.update(warm_scaling=False, scaling=10)
+        return dataclasses.replace(self, **kw).validate()
+
+    def validate(self) -> "QPSettings":
+        def bad(msg):
+            raise UsageError(msg)
+        if not (isinstance(self.iters, int) and self.iters >= 0):
+            bad(f"QPSettings.iters={self.iters!r}; must be an int >= 0")
+        if not self.rho > 0:
+            bad(f"QPSettings.rho={self.rho!r}; must be > 0")
+        if not self.sigma > 0:
+            bad(f"QPSettings.sigma={self.sigma!r}; must be > 0")
+        if self.max_cond is not None and not self.max_cond > 1:
+            bad(f"QPSettings.max_cond={self.max_cond!r}; must be > 1 or None")
+        if not 0 < self.alpha < 2:
+            bad(f"QPSettings.alpha={self.alpha!r}; must be in (0, 2)")
+        if not (isinstance(self.scaling, int) and self.scaling >= 0):
+            bad(f"QPSettings.scaling={self.scaling!r}; must be an int >= 0")
+        if any((not isinstance(k, int)) or k <= 0 for k in self.rho_updates) or \
+                list(self.rho_updates) != sorted(set(self.rho_updates)):
+            bad(f"QPSettings.rho_updates={self.rho_updates!r}; must be increasing positive ints")
+        if not (isinstance(self.polish_rounds, int) and self.polish_rounds >= 0):
+            bad(f"QPSettings.polish_rounds={self.polish_rounds!r}; must be an int >= 0")
+        if not (isinstance(self.polish_refine, int) and self.polish_refine >= 0):
+            bad(f"QPSettings.polish_refine={self.polish_refine!r}; must be an int >= 0")
+        if self.matvec not in ("einsum", "reduce"):
+            bad(f"QPSettings.matvec={self.matvec!r}; allowed: einsum, reduce")
+        if not (isinstance(self.prox_every, int) and self.prox_every >= 0):
+            bad(f"QPSettings.prox_every={self.prox_every!r}; must be an int >= 0")
+        if not (isinstance(self.unroll, int) and self.unroll >= 1):
+            bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
+        if self.triangular not in TRIANGULAR:
+            bad(f"QPSettings.triangular={self.triangular!r}; allowed: {', '.join(TRIANGULAR)}")
+        if self.backend not in BACKENDS:
+            bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
+        if self.loop not in LOOPS:
+            bad(f"QPSettings.loop={self.loop!r}; allowed: {', '.join(LOOPS)}")
+        if self.loop == "pallas" and any(k < self.iters for k in self.rho_updates):
+            bad(f"QPSettings.loop='pallas' runs no ρ update; got rho_updates={self.rho_updates!r} within "
+                f"iters={self.iters} (use rho_updates=(), as QPSettings.warm does, or loop='auto')")
+        if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
+            bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
+        if self.backend == "pallas":
+            from mjx_loco.qp.fused import unsupported_reason
+            why = unsupported_reason(self, jnp.float32)
+            if why is not None:
+                bad(f"QPSettings.backend='pallas' cannot run {why}; use backend='xla' or 'auto'")
+        return self
+
+
+@struct.dataclass
+class QPWarmStart:
+    """Warm start: primal x (..., n), slack z (..., m), dual y (..., m), optional ρ (...,).
+
+    (z, y) start the condensed iteration, x (optional) is the initial proximal centre of
+    OSQP's σ-term, ρ (optional) replaces settings.rho. A QPSolution works as a warm start
+    too (it has the same fields). scale_d (..., n), scale_e (..., m), scale_c (...): an
+    equilibration to start from (used only with QPSettings.warm_scaling)."""
+    x: Any = None
+    z: Any = None
+    y: Any = None
+    rho: Any = None
+    scale_d: Any = None
+    scale_e: Any = None
+    scale_c: Any = None
+
+
+@struct.dataclass
+class QPSolution:
+    """Result of `solve`; every field is finite.
+
+    x (..., n)       primal solution: the x-update at the final (z, y)
+    z (..., m)       slack, z in [l, u]
+    y (..., m)       dual (OSQP sign: P x + q + A^T y = 0; y > 0 on active upper bounds)
+    prim_res (...)   ||A x - z||_inf (unscaled, as OSQP)
+    dual_res (...)   ||P x + q + A^T y||_inf (unscaled, as OSQP)
+    rho (...)        the inequality-row ρ of the last phase (scaled problem); pass the
+                     solution as `warm=` to reuse it
+    flags (...)      int32 bitmask of FLAG_* (0 = clean and converged)
+    ok (...)         bool: no FLAGS_FAILED bit set (x is a finite answer to the QP asked;
+                     it may still be inaccurate: see `converged`)
+    converged (...)  bool: ok and OSQP's termination test at eps_abs / eps_rel passes
+    iters (...)      int32: ADMM iterations run (== settings.iters)
+    scale_d (..., n), scale_e (..., m), scale_c (...)
+                     the equilibration used (P̄ = c·D P D, Ā = E A D); the next solve of a similar
+                     QP can start from it (QPSettings.warm_scaling). Ones on the fused kernel,
+                     which does not report it.
+    """
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    prim_res: jax.Array
+    dual_res: jax.Array
+    rho: jax.Array
+    flags: jax.Array
+    ok: jax.Array
+    converged: jax.Array
+    iters: jax.Array
+    scale_d: jax.Array
+    scale_e: jax.Array
+    scale_c: jax.Array
+
+
+def _mv(M, v):
+    """Batched matvec M (B, r, c) @ v (B, c) -> (B, r) at full float32 precision."""
+    return jnp.einsum("bij,bj->bi", M, v, precision=HIGHEST)
+
+
+def _mtv(M, v):
+    """Batched M^T v: M (B, r, c), v (B, r) -> (B, c)."""
+    return jnp.einsum("bij,bi->bj", M, v, precision=HIGHEST)
+
+
+def _amax(x, axis=-1):
+    return jnp.max(jnp.abs(x), axis=axis)
+
+
+def _limit(v):
+    # OSQP limit_scaling: tiny norms -> 1 (leave the row/column alone), huge ones capped.
+    return jnp.where(v < MIN_SCALING, 1.0, jnp.minimum(v, MAX_SCALING))
+
+
+def _ruiz(P, q, A, iters, start=None):
+    """Modified Ruiz equilibration of KKT = [[P, A^T], [A, 0]] plus cost scaling (OSQP scale_data).
+
+    Returns scaled (P, q, A) and D (B, n), E (B, m), c (B,) with
+    P̄ = c·D P D, q̄ = c·D q, Ā = E A D. `start` = (D0, E0, c0): begin from that scaling
+    (applied first; non-finite or non-positive entries count as 1) instead of the identity.
+
+    The loop carries only the scaling vectors and the norms, not scaled copies of P and A:
+    every norm it needs is one of the original matrices' with the current D, E folded in
+    (colmax|c D P D| = c·D·colmax(D|P|), and the norms that end one step's cost scaling are the
+    next step's column and row norms). So each step is one read of P and A and no write, and
+    the scaling is applied once at the end, where OSQP's loop (as this one did until session 7)
+    rewrites both every step: a step was ~3 passes over P and A, now 1 (same scaling, up to
+    rounding: tests/test_qp.py compares the two).
+    """
+    B, n = q.shape
+    m = A.shape[1]
+    D = jnp.ones((B, n), q.dtype)
+    E = jnp.ones((B, m), q.dtype)
+    c = jnp.ones((B,), q.dtype)
+    if start is not None:
+        def pos(v, like):
+            v = jnp.broadcast_to(jnp.asarray(v, q.dtype), like.shape)
+            return jnp.where(jnp.isfinite(v) & (v > 0), v, 1.0)
+        D, E, c = pos(start[0], D), pos(start[1], E), pos(start[2], c)
+
+    def apply(D, E, c):
+        return (P * (c[:, None, None] * D[:, :, None] * D[:, None, :]), q * (c[:, None] * D),
+                A * (E[:, :, None] * D[:, None, :]), D, E, c)
+
+    if iters == 0:
+        return apply(D, E, c) if start is not None else (P, q, A, D, E, c)
+    absP, absA = jnp.abs(P), jnp.abs(A)
+
+    def norms(D, E):
+        # ∞-norms of the columns of D|P|D (c left out) and E|A|D, and of the rows of E|A|D
+        pc = D * jnp.max(absP * D[:, :, None], axis=-2)
+        ac = D * jnp.max(absA * E[:, :, None], axis=-2)
+        ar = E * jnp.max(absA * D[:, None, :], axis=-1)
+        return pc, ac, ar
+
+    def step(_, carry):
+        D, E, c, pc, ac, ar = carry
+        # KKT column norms: the first n are the [P̄; Ā] columns, the last m the Ā rows
+        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(c[:, None] * pc, ac)))
+        Et = 1.0 / jnp.sqrt(_limit(ar))
+        D, E = D * Dt, E * Et
+        pc, ac, ar = norms(D, E)
+        # cost scaling: 1 / max(mean col-norm of P̄, ||q̄||_inf), on the newly scaled data
+        ct = jnp.maximum(_limit(c * jnp.mean(pc, axis=-1)), _limit(c * _amax(q * D)))
+        return D, E, c / _limit(ct), pc, ac, ar
+
+    # a loop, not unrolled: keeps the compiled program (and compile time) small
+    D, E, c, *_ = jax.lax.fori_loop(0, iters, step, (D, E, c) + norms(D, E))
+    return apply(D, E, c)
+
+
+class _Factor(struct.PyTreeNode):
+    S: jax.Array      # (B, m, m)  A K^-1 A^T
+    cvec: jax.Array   # (B, m)     -A K^-1 q_eff
+    Linv: jax.Array   # (B, n, n)  chol(K)^-1 (lower triangular)
+    Bt: jax.Array     # (B, n, m)  L^-1 A^T
+    b: jax.Array      # (B, n)     L^-1 q_eff
+    sig: jax.Array    # (B,)       the σ in K (settings.sigma, raised by the conditioning guard)
+    bad: jax.Array    # (B,)       factorisation failed
+
+
+def tri_inv_blocked(L, leaf: int = 8):
+    """Inverse of a batch of lower-triangular matrices L (B, k, k), any k, by recursive 2×2
+    blocking: [[L11, 0], [L21, L22]]⁻¹ = [[X11, 0], [-X22 L21 X11, X22]] with Xii = Lii⁻¹, down
+    to leaves of at most `leaf` rows solved by unrolled forward substitution. Everything above
+    the leaves is batched matmuls (HIGHEST precision: TF32 would wreck it), which a GPU runs
+    better than a batched triangular solve of tiny systems (2x on an H100: QPSettings.triangular).
+    Blocked triangular inversion has the forward-substitution error bound up to a constant
+    (Du Croz & Higham 1992)."""
+    k = L.shape[-1]
+    if k <= leaf:
+        eye = jnp.eye(k, dtype=L.dtype)
+        rows = []
+        for i in range(k):
+            acc = jnp.broadcast_to(eye[i], L.shape[:-2] + (k,))
+            for j in range(i):
+                acc = acc - L[..., i, j, None] * rows[j]
+            rows.append(acc / L[..., i, i, None])
+        return jnp.stack(rows, axis=-2)
+    h = k // 2
+    X11 = tri_inv_blocked(L[..., :h, :h], leaf)
+    X22 = tri_inv_blocked(L[..., h:, h:], leaf)
+    X21 = -jnp.einsum("...ij,...jk,...kl->...il", X22, L[..., h:, :h], X11, precision=HIGHEST)
+    top = jnp.concatenate([X11, jnp.zeros(L.shape[:-2] + (h, k - h), L.dtype)], axis=-1)
+    return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
+
+
+def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
+    """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
+    with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
+
+    Conditioning guard: ADMM is non-expansive only if every eigenvalue μ of ρ^½ S ρ^½ lies in
+    [0, 1] (exactly, S ≤ ρ^-1), and the equality-row iteration y ← (I - αρS) y + ... diverges
+    once αμ > 2. In float32, S carries an error of about ε·cond(K): on a TSID QP of a robot
+    falling on hills, cond(K) was 8.5e7 with σ = 1e-6 and ρ_eq = 10, the computed S had μ = 2.22,
+    and 25 iterations grew x to 1e10 (float64 gives μ ≤ 1 - 3e-8). So σ is raised per QP to
+    ‖K‖_∞ / max_cond (a Gershgorin bound on λ_max), which caps cond(K) at max_cond. With the
+    proximal term the fixed point is still the QP's solution; only the convergence of flat
+    directions slows, and only on QPs that need it.
+    """
+    n = q.shape[-1]
+    eye = jnp.eye(n, dtype=q.dtype)
+    K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
+    kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=-1), axis=-1)
+    sig = jnp.maximum(sigma, kmax / max_cond)
+    sig = jnp.where(jnp.isfinite(sig), sig, sigma)
+    K = K0 + sig[:, None, None] * eye
+    L = jnp.linalg.cholesky(K)
+    bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
+    # Replace a failed factor by the Cholesky factor of diag(K) (regularised): keeps the
+    # iteration finite; the QP is flagged.
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sig[:, None]))
+    dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
+    L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
+    # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
+    # on the GPU than batched trsm of vectors, and each trsm costs ~1 s of CPU compile time).
+    m = A.shape[-2]
+    if triangular == "auto":
+        from mjx_loco._compat import on_gpu
+        triangular = "blocked" if on_gpu() else "trsm"
+    if triangular == "blocked":
+        Linv = tri_inv_blocked(L)
+        Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
+    else:
+        rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
+        W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
+        Bt, Linv = W[..., :m], W[..., m:]
+    b = _mv(Linv, q - sig[:, None] * xc)
+    S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
+    cvec = -_mtv(Bt, b)
+    return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad)
+
+
+def _set_q(F: _Factor, q, xc):
+    """Same K, new proximal centre: b = L^-1 (q - σ x_c), c = -A K^-1 (q - σ x_c)."""
+    b = _mv(F.Linv, q - F.sig[:, None] * xc)
+    return F.replace(b=b, cvec=-_mtv(F.Bt, b))
+
+
+def _x_from_w(F: _Factor, w):
+    """x̃ = K^-1 (A^T w - q) = L^-T (Bt w - b)."""
+    return _mtv(F.Linv, _mv(F.Bt, w) - F.b)
+
+
+def _max_cond(settings, dtype) -> float:
+    if settings.max_cond is not None:
+        return float(settings.max_cond)
+    return 1e12 if jnp.dtype(dtype) == jnp.float64 else 1e6
+
+
+def _rho_vector(rho, is_eq, is_free, settings):
+    """Per-row ρ (B, m) from the per-QP scalar ρ (B,), as OSQP's set_rho_vec."""
+    r = jnp.broadcast_to(rho[:, None], is_eq.shape)
+    r = jnp.where(is_eq, settings.rho_eq_scale * r, r)
+    return jnp.where(is_free, jnp.asarray(settings.rho_min, r.dtype), r)
+
+
+def _admm_loop(F: _Factor, z, y, rho_vec, l, u, iters, settings, y_prev):
+    """`iters` condensed ADMM iterations on (z, y). Returns (z, y, y_prev)."""
+    alpha = settings.alpha
+    inv_rho = 1.0 / rho_vec
+    S, cvec = F.S, F.cvec
+
+    if settings.matvec == "reduce":
+        def matvec(w):
+            return jnp.sum(S * w[:, None, :], axis=-1)
+    else:
+        def matvec(w):
+            return _mv(S, w)
+
+    def body(_, carry):
+        z, y, _yp = carry
+        zt = matvec(rho_vec * z - y) + cvec
+        v = alpha * zt + (1.0 - alpha) * z
+        zn = jnp.clip(v + inv_rho * y, l, u)
+        yn = y + rho_vec * (v - zn)
+        return zn, yn, y
+
+    if iters == 0:
+        return z, y, y_prev
+    return jax.lax.fori_loop(0, iters, body, (z, y, y_prev), unroll=min(settings.unroll, iters))
+
+
+def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=None):
+    """The solver on flat batches: P (B,n,n), q (B,n), A (B,m,n), l/u (B,m)."""
+    dtype = q.dtype
+    big = jnp.asarray(settings.inf_bound, dtype)
+    flags = jnp.zeros(q.shape[:1], jnp.int32)
+
+    # --- sanitise inputs -------------------------------------------------------------
+    fin_in = (jnp.all(jnp.isfinite(P), axis=(-2, -1)) & jnp.all(jnp.isfinite(q), -1)
+              & jnp.all(jnp.isfinite(A), axis=(-2, -1)) & ~jnp.any(jnp.isnan(l), -1)
+              & ~jnp.any(jnp.isnan(u), -1))
+    flags = flags | jnp.where(fin_in, 0, FLAG_NONFINITE_INPUT)
+    P = jnp.where(jnp.isfinite(P), P, 0.0)
+    P = 0.5 * (P + jnp.swapaxes(P, -1, -2))
+    q = jnp.where(jnp.isfinite(q), q, 0.0)
+    A = jnp.where(jnp.isfinite(A), A, 0.0)
+    l = jnp.where(jnp.isnan(l), -big, l)
+    u = jnp.where(jnp.isnan(u), big, u)
+    flags = flags | jnp.where(jnp.any(l > u, -1), FLAG_BOUNDS_INVERTED, 0)
+    lo_inf = l <= -big
+    hi_inf = u >= big
+    l = jnp.clip(l, -big, big)
+    u = jnp.clip(u, -big, big)
+    P0, q0, A0 = P, q, A   # unscaled (sanitised) data for the residuals
+
+    # --- scaling ---------------------------------------------------------------------
+    Ps, qs, As, D, E, cs = _ruiz(P, q, A, settings.scaling, start=wscale)
+    ls = jnp.where(lo_inf, -big, jnp.clip(E * l, -big, big))
+    us = jnp.where(hi_inf, big, jnp.clip(E * u, -big, big))
+    is_free = lo_inf & hi_inf
+    is_eq = (us - ls < RHO_TOL) & ~is_free
+
+    # --- initial iterate (scaled) ----------------------------------------------------
+    B, m = ls.shape
+    if wz is None:
+        z = jnp.zeros((B, m), dtype)
+        y = jnp.zeros((B, m), dtype)
+    else:
+        z = jnp.where(jnp.isfinite(wz), wz, 0.0) * E
+        y = jnp.where(jnp.isfinite(wy), wy, 0.0) * cs[:, None] / E
+    z = jnp.clip(z, ls, us)
+    rho = jnp.full((B,), settings.rho, dtype)
+    if wrho is not None:
+        rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
+        rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
+
+    # --- ADMM phases separated by ρ updates, segments separated by proximal updates ---
+    # OSQP's x-update has σ·x^k on its right-hand side; the condensed loop carries no x, so
+    # it uses a lagged proximal centre x_c instead (q_eff = q - σ x_c), refreshed every
+    # `prox_every` iterations and at every ρ update. Its fixed point is then the solution of
+    # the QP itself (not of P + σI, whose bias is large when the scaled P has eigenvalues
+    # near σ, as the TSID force block has).
+    xc = jnp.zeros((B, Ps.shape[-1]), dtype) if wx is None else \
+        jnp.where(jnp.isfinite(wx), wx, 0.0) / D
+    bounds = [k for k in settings.rho_updates if k < settings.iters]
+    phases = [b - a for a, b in zip([0] + bounds, bounds + [settings.iters])]
+    segs = []   # (starts with a ρ update?, length); the first segment starts from the initial factor
+    for n_it in phases:
+        seg = settings.prox_every if settings.prox_every > 0 else max(n_it, 1)
+        for start in range(0, n_it, seg):
+            segs.append((start == 0 and bool(segs), min(seg, n_it - start)))
+    y_prev = y
+    rho_vec = _rho_vector(rho, is_eq, is_free, settings)
+    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
+    fbad = F.bad
+
+    def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
+        """Segment start: a ρ update (re-estimate, refactor) or a proximal-centre refresh."""
+        def rho_update(F, rho, rho_vec, fbad):
+            rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
+            xc = _x_from_w(F, rho_vec * z - y)
+            rho_vec = _rho_vector(rho, is_eq, is_free, settings)
+            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
+            return F, rho, rho_vec, fbad | F.bad
+
+        def prox(F, rho, rho_vec, fbad):
+            xc = _x_from_w(F, rho_vec * z - y)
+            return _set_q(F, qs, xc), rho, rho_vec, fbad
+
+        if isinstance(is_rho, bool):
+            return (rho_update if is_rho else prox)(F, rho, rho_vec, fbad)
+        return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
+
+    rest = segs[1:]
+    if segs and _use_loop_kernel(settings, dtype, bounds):
+        from mjx_loco.qp import fused
+        z, y, y_prev, b = fused.loop_call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
+        F = F.replace(b=b)
+        rest = []
+    elif segs:
+        z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
+    if len(rest) > 1 and len({k for _, k in rest}) == 1:
+        # Equal segments (the default schedule): one compiled segment in a loop, the ρ updates
+        # chosen by lax.cond. Unrolling all of them costs ~1 s of CPU compile per factorisation.
+        seg_len = rest[0][1]
+        is_rho_arr = jnp.asarray([r for r, _ in rest])
+
+        def seg_body(j, carry):
+            F, z, y, y_prev, rho, rho_vec, fbad = carry
+            F, rho, rho_vec, fbad = refresh(is_rho_arr[j], F, z, y, rho, rho_vec, fbad)
+            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, seg_len, settings, y_prev)
+            return F, z, y, y_prev, rho, rho_vec, fbad
+
+        F, z, y, y_prev, rho, rho_vec, fbad = jax.lax.fori_loop(
+            0, len(rest), seg_body, (F, z, y, y_prev, rho, rho_vec, fbad))
+    else:
+        for is_rho, k in rest:
+            F, rho, rho_vec, fbad = refresh(is_rho, F, z, y, rho, rho_vec, fbad)
+            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, k, settings, y_prev)
+    flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
+
+    xs = _x_from_w(F, rho_vec * z - y)
+    # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) ---
+    dy = y - y_prev
+    ndy = _amax(dy)
+    dyn = dy / jnp.maximum(ndy, DIVISION_TOL)[:, None]
+    Atdy = _amax(jnp.einsum("bij,bi->bj", As, dyn, precision=HIGHEST) / D)  # unscale columns
+    sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, jnp.inf, 0.0), us * jnp.maximum(dyn, 0.0))
+                  + jnp.where(lo_inf, jnp.where(dyn < 0, jnp.inf, 0.0), ls * jnp.minimum(dyn, 0.0)), -1)
+    pinf = (ndy > 1e-6) & (Atdy < settings.eps_prim_inf) & (sup < -settings.eps_prim_inf)
+    flags = flags | jnp.where(pinf, FLAG_PRIMAL_INFEASIBLE, 0)
+
+    # --- unscale, make finite, residuals ---------------------------------------------
+    def finish(xs, zs, ys):
+        x = D * xs
+        z = zs / E
+        y = E * ys / cs[:, None]
+        fin = (jnp.all(jnp.isfinite(x), -1) & jnp.all(jnp.isfinite(z), -1) & jnp.all(jnp.isfinite(y), -1))
+        x = jnp.clip(jnp.where(jnp.isfinite(x), x, 0.0), -big, big)
+        z = jnp.clip(jnp.where(jnp.isfinite(z), z, 0.0), l, u)
+        y = jnp.clip(jnp.where(jnp.isfinite(y), y, 0.0), -big, big)
+        Ax = _mv(A0, x)
+        Px = _mv(P0, x)
+        Aty = _mtv(A0, y)
+        prim = _amax(Ax - z)
+        dual = _amax(Px + q0 + Aty)
+        # residuals can overflow for garbage input; keep them finite
+        prim = jnp.where(jnp.isfinite(prim), prim, big)
+        dual = jnp.where(jnp.isfinite(dual), dual, big)
+        eps_p = settings.eps_abs + settings.eps_rel * jnp.maximum(_amax(Ax), _amax(z))
+        eps_d = settings.eps_abs + settings.eps_rel * jnp.maximum(jnp.maximum(_amax(Px), _amax(Aty)), _amax(q0))
+        return x, z, y, prim, dual, eps_p, eps_d, fin
+
+    # jaxlib's CPU LAPACK kernels (getrf, trsm, potrf) each wait on the shared intra-op pool;
+    # two running concurrently on a 2-core host deadlock (seen with jaxlib 0.10.2). Make the
+    # polishing LU depend on the triangular solve above so that they never run side by side.
+    xs, Ps, qs, As = jax.lax.optimization_barrier((xs, Ps, qs, As))
+    zs_admm, ys_admm = z, y
+    x, z, y, prim, dual, eps_p, eps_d, fin_out = finish(xs, z, y)
+    ok_dummy = jnp.zeros(q.shape[:1], bool)
+    if settings.polish_rounds:
+        # Polishing rounds: the first guesses the active set from ADMM's (z, y) as OSQP does;
+        # each further round updates it from the last polished point by the primal-dual
+        # active-set rule (add violated rows, drop rows whose multiplier has the wrong sign).
+        # A round's point is kept if its signs are consistent and its residuals (relative to
+        # OSQP's tolerances) beat the best so far -- OSQP keeps a polished point only if better.
+        lower = ((zs_admm - ls) < -ys_admm) & ~is_free
+        upper = ((us - zs_admm) < ys_admm) & ~lower & ~is_free
+        xc, yc = xs, ys_admm
+        score = jnp.maximum(prim / eps_p, dual / eps_d)
+        polished = jnp.zeros_like(ok_dummy)
+
+        def polish_round(_, carry):
+            best, polished, lower, upper, xc, yc = carry
+            xp, yp, sign_ok = _polish(Ps, qs, As, ls, us, is_eq, lower, upper, xc, yc, settings.polish_delta,
+                                      settings.polish_refine)
+            Axp = _mv(As, xp)
+            zp = jnp.clip(Axp, ls, us)
+            px, pz, py, pprim, pdual, peps_p, peps_d, pfin = finish(xp, zp, yp)
+            pscore = jnp.maximum(pprim / peps_p, pdual / peps_d)
+            take = sign_ok & pfin & (pscore <= best[-1])
+            sel = lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+            best = tuple(sel(a, b) for a, b in zip((px, pz, py, pprim, pdual, peps_p, peps_d, pscore), best))
+            # primal-dual active-set update (Hintermüller, Ito & Kunisch 2002), scaled data
+            upper = (yp + (Axp - us) > 0) & ~is_free & ~is_eq
+            lower = (yp + (Axp - ls) < 0) & ~is_free & ~is_eq & ~upper
+            return best, polished | take, lower, upper, xp, yp
+
+        # a loop, not unrolled: one compiled round (compile time grows with unrolled LUs)
+        best, polished, *_ = jax.lax.fori_loop(
+            0, settings.polish_rounds, polish_round,
+            ((x, z, y, prim, dual, eps_p, eps_d, score), polished, lower, upper, xc, yc))
+        x, z, y, prim, dual, eps_p, eps_d, score = best
+        flags = flags | jnp.where(polished, FLAG_POLISHED, 0)
+    flags = flags | jnp.where(fin_out, 0, FLAG_NONFINITE_OUTPUT)
+    conv = (prim <= eps_p) & (dual <= eps_d)
+    flags = flags | jnp.where(conv, 0, FLAG_NOT_CONVERGED)
+    ok = (flags & FLAGS_FAILED) == 0
+    return QPSolution(x=x, z=z, y=y, prim_res=prim, dual_res=dual, rho=rho, flags=flags, ok=ok,
+                      converged=ok & conv, iters=jnp.full(q.shape[:1], settings.iters, jnp.int32),
+                      scale_d=D, scale_e=E, scale_c=cs)
+
+
+def _polish(P, q, A, l, u, is_eq, lower, upper, x, y, delta, refine):
+    """One polishing solve (OSQP, Stellato et al. 2020, section 4.2), batched and static-shaped.
+
+    Solves the equality-constrained QP on the active set (lower | upper | is_eq) through the
+    regularised KKT system [[P + δI, A_aᵀ], [A_a, -δI]], with `refine` steps of iterative
+    refinement against the unregularised one. Inactive rows keep their place as trivial rows
+    (y_i = 0), so every QP of the batch has the same (n+m)-square system. The first solve is
+    proximal around (x, y): refinement never moves the part of y in the null space of A_aᵀ
+    (degenerate active sets: rank-deficient contact rows, both pyramid faces at f = 0), so
+    that part keeps the signs of the multipliers it started from.
+    Returns x, y (scaled) and `sign_ok`: the multipliers have the signs the active set implies.
+    """
+    B, n = q.shape
+    m = l.shape[-1]
+    act = lower | upper | is_eq
+    b = jnp.where(act, jnp.where(upper, u, l), 0.0)
+    af = act.astype(q.dtype)
+    Aa = A * af[:, :, None]
+    top = jnp.concatenate([P, jnp.swapaxes(Aa, -1, -2)], axis=-1)
+    bot = jnp.concatenate([Aa, -jnp.eye(m, dtype=q.dtype) * (1.0 - af)[:, None, :]], axis=-1)
+    K0 = jnp.concatenate([top, bot], axis=-2)
+    reg = jnp.concatenate([jnp.full((B, n), delta, q.dtype), -delta * af], axis=-1)
+    Kd = K0 + reg[:, :, None] * jnp.eye(n + m, dtype=q.dtype)
+    lu, piv, _ = jax.lax.linalg.lu(Kd)
+    rhs = jnp.concatenate([-q, b], axis=-1)
+
+    def lu_solve(r):
+        # Flush subnormals first: LAPACK runs outside XLA's flush-to-zero mode on the CPU, and
+        # converged ADMM duals decay into the subnormal range (a 10-40x slowdown, seen on jaxlib 0.10.2).
+        r = jnp.where(jnp.abs(r) < _TINY, 0.0, r)
+        return jax.scipy.linalg.lu_solve((lu, piv), r[..., None])[..., 0]
+
+    sol = lu_solve(rhs + delta * jnp.concatenate([x, -y * af], axis=-1))
+    if refine:
+        sol = jax.lax.fori_loop(0, refine, lambda _, s: s + lu_solve(rhs - _mv(K0, s)), sol)
+    sol = jnp.where(jnp.isfinite(sol), sol, 0.0)
+    xp, yp = sol[:, :n], sol[:, n:] * af
+    tol = 1e-5 * jnp.maximum(_amax(yp), 1.0)[:, None]
+    sign_ok = jnp.all(jnp.where(lower & ~is_eq, yp <= tol, True) & jnp.where(upper & ~is_eq, yp >= -tol, True),
+                      axis=-1)
+    return xp, yp, sign_ok
+
+
+def _rho_estimate(F, P, q, A, z, y, rho_vec, rho):
+    """OSQP compute_rho_estimate on the scaled problem, at the current (z, y)."""
+    x = _x_from_w(F, rho_vec * z - y)
+    Ax = _mv(A, x)
+    Px = _mv(P, x)
+    Aty = _mtv(A, y)
+    rp = _amax(Ax - z) / (jnp.maximum(_amax(z), _amax(Ax)) + DIVISION_TOL)
+    rd = _amax(Px + q + Aty) / (jnp.maximum(jnp.maximum(_amax(q), _amax(Aty)), _amax(Px)) + DIVISION_TOL)
+    new = rho * jnp.sqrt(rp / (rd + DIVISION_TOL))
+    new = jnp.clip(new, RHO_MIN, RHO_MAX)
+    return jnp.where(jnp.isfinite(new), new, rho)
+
+
+def _use_fused(settings, dtype) -> bool:
+    from mjx_loco.qp.fused import unsupported_reason
+    if settings.backend == "xla":
+        return False
+    why = unsupported_reason(settings, dtype)
+    if settings.backend == "pallas":
+        if why is not None:
+            raise UsageError(f"QPSettings.backend='pallas' cannot run {why}; use backend='xla' or 'auto'")
+        return True
+    return why is None and jax.default_backend() == "gpu"     # auto
+
+
+def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:
+    """QPSettings.loop: run the iterations as qp/fused.py's loop kernel?"""
+    if settings.loop == "xla":
+        return False
+    ok = not rho_bounds and jnp.dtype(dtype) == jnp.float32
+    if settings.loop == "pallas":
+        if not ok:
+            raise UsageError(f"QPSettings.loop='pallas' needs float32 and no ρ update within the iterations; "
+                             f"got dtype {jnp.dtype(dtype).name}, ρ updates at {list(rho_bounds)}; use loop='auto'")
+        return True
+    return ok and jax.default_backend() == "gpu"     # auto
+
+
+def _solve_fused_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=None):
+    """The fused-kernel path (qp/fused.py) on flat batches; same inputs and outputs as _solve_flat."""
+    from mjx_loco.qp import fused
+    B, n = q.shape
+    m = l.shape[-1]
+    dtype = q.dtype
+    zeros = lambda k: jnp.zeros((B, k), dtype)   # noqa: E731
+    wx = zeros(n) if wx is None else wx
+    if wz is None:
+        wz, wy = zeros(m), zeros(m)
+    rho = jnp.full((B,), settings.rho, dtype)
+    if wrho is not None:
+        rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
+        rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
+    x, z, y, st = fused.fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, _max_cond(settings, dtype))
+    col = lambda k: st[:, k]                     # noqa: E731
+    on = lambda k: col(k) > 0.5                  # noqa: E731
+    prim, dual = col(fused.ST_PRIM), col(fused.ST_DUAL)
+    flags = (jnp.where(on(fused.ST_FIN_IN), 0, FLAG_NONFINITE_INPUT)
+             | jnp.where(on(fused.ST_INVERTED), FLAG_BOUNDS_INVERTED, 0)
+             | jnp.where(on(fused.ST_FBAD), FLAG_FACTOR_FAILED, 0)
+             | jnp.where(on(fused.ST_PINF), FLAG_PRIMAL_INFEASIBLE, 0)
+             | jnp.where(on(fused.ST_FIN_OUT), 0, FLAG_NONFINITE_OUTPUT))
+    conv = (prim <= col(fused.ST_EPS_P)) & (dual <= col(fused.ST_EPS_D))
+    flags = (flags | jnp.where(conv, 0, FLAG_NOT_CONVERGED)).astype(jnp.int32)
+    ok = (flags & FLAGS_FAILED) == 0
+    return QPSolution(x=x, z=z, y=y, prim_res=prim, dual_res=dual, rho=col(fused.ST_RHO), flags=flags, ok=ok,
+                      converged=ok & conv, iters=jnp.full((B,), settings.iters, jnp.int32),
+                      scale_d=jnp.ones((B, n), dtype), scale_e=jnp.ones((B, m), dtype),
+                      scale_c=jnp.ones((B,), dtype))
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, wscale, settings):
+    batch = jnp.broadcast_shapes(P.shape[:-2], q.shape[:-1], A.shape[:-2], l.shape[:-1], u.shape[:-1])
+    n, m = q.shape[-1], l.shape[-1]
+    nb = 1
+    for s in batch:
+        nb *= s
+
+    def flat(a, tail):
+        return jnp.broadcast_to(a, batch + tail).reshape((nb,) + tail)
+
+    args = [flat(P, (n, n)), flat(q, (n,)), flat(A, (m, n)), flat(l, (m,)), flat(u, (m,))]
+    if wx is not None:
+        wx = flat(wx, (n,))
+    if wz is not None:
+        wz, wy = flat(wz, (m,)), flat(wy, (m,))
+    if wrho is not None:
+        wrho = flat(wrho, ())
+    if wscale is not None:
+        wscale = (flat(wscale[0], (n,)), flat(wscale[1], (m,)), flat(wscale[2], ()))
+    impl = _solve_fused_flat if _use_fused(settings, args[1].dtype) else _solve_flat
+    sol = impl(*args, wx, wz, wy, wrho, settings, wscale)
+    return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), sol)
+
+
+def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any] = None) -> QPSolution:
+    """Solve a batch of dense QPs  min 1/2 x'Px + q'x  s.t.  l <= Ax <= u  with a fixed ADMM budget.
+
+    OSQP's ADMM (Stellato et al. 2020) in condensed form, unrolled to exactly `settings.iters`
+    iterations (no early exit, so the cost is data-independent), then optional polishing.
+    One jit-compiled program per (shapes, dtype, settings, which warm fields are given).
+
+    Args:
+      P: (..., n, n) PSD cost; only its symmetric part (P + P^T)/2 is used.
+      q: (..., n) linear cost.
+      A: (..., m, n) constraint matrix.
+      l, u: (..., m) bounds. ±inf (or |bound| >= settings.inf_bound) is infinite; a row with
+        both bounds infinite is free; l == u makes an equality row (ρ_eq = rho_eq_scale·ρ).
+        The leading (batch) axes of all five broadcast against each other.
+      settings: QPSettings (hashable, static). `QPSettings()` is the cold-start default: 1200
+        iterations, 9 ρ re-estimations, 6 polishing rounds; it meets the issue's float32
+        target (median ||x - x_osqp||_inf / max(1, ||x_osqp||_inf) <= 1e-3, p99 <= 1e-2) on the
+        TSID-shaped QPs of tsid_like (tests/test_qp.py::test_tsid_cold_default_accuracy).
+        `QPSettings.warm(k)` (the controller's setting: k iterations, no ρ update) is meant
+        for warm starts. Settings are checked: a bad value raises UsageError.
+      warm: optional warm start, a QPWarmStart(x, z, y[, rho]) or the previous QPSolution
+        (x (..., n), z and y (..., m), rho (...,)). z, y start the iteration, x is the
+        proximal centre of OSQP's σ-term (so the exact previous solution is a fixed point),
+        rho (if given and > 0) replaces settings.rho. Non-finite entries are treated as 0.
+
+    Returns:
+      QPSolution, batch shape = the broadcast batch shape, dtype of the inputs (float32
+      unless x64 is on and float64 is passed). Every field is finite, whatever the input:
+        x (..., n), z (..., m) with l <= z <= u, y (..., m) (OSQP's sign: y > 0 on active
+          upper bounds, y < 0 on active lower bounds; P x + q + A^T y = 0 at a solution).
+        prim_res (...) = ||A x - z||_inf and dual_res (...) = ||P x + q + A^T y||_inf, OSQP's
+          residuals, on the unscaled (sanitised) data; after polishing, z = Π_[l,u](A x).
+        rho (...): the inequality-row ρ in use at the end (scaled problem), for warm starts.
+        flags (...) int32 bitmask:
+          FLAG_NONFINITE_INPUT (1)   NaN/inf in P, q, A (set to 0) or NaN in l, u (made free)
+          FLAG_BOUNDS_INVERTED (2)   some l > u
+          FLAG_FACTOR_FAILED (4)     K = P + σI + A^T diag(ρ) A not positive definite (e.g. P not
+                                     PSD): replaced by its diagonal
+          FLAG_NONFINITE_OUTPUT (8)  an iterate overflowed; x, y zeroed / clipped
+          FLAG_NOT_CONVERGED (16)    OSQP's termination test fails: prim_res > eps_abs +
+                                     eps_rel·max(|Ax|, |z|) or dual_res > eps_abs +
+                                     eps_rel·max(|Px|, |A^T y|, |q|) (∞-norms)
+          FLAG_PRIMAL_INFEASIBLE (32) the last y step certifies infeasibility (OSQP's test)
+          FLAG_POLISHED (64)         informational: a polished point was accepted
+        ok (...) = no bit of FLAGS_FAILED (1|2|4|8|32) set; converged (...) = ok and not 16.
+        iters (...) = settings.iters.
+
+    Raises UsageError for inconsistent shapes or bad settings. jit- and vmap-able; not
+    differentiable in any useful sense (no custom VJP).
+    """
+    settings = settings.validate()
+    P, q, A, l, u = (jnp.asarray(a) for a in (P, q, A, l, u))
+    dtype = jnp.result_type(P, q, A, l, u)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.float32
+    P, q, A, l, u = (a.astype(dtype) for a in (P, q, A, l, u))
+    if P.ndim < 2 or q.ndim < 1 or A.ndim < 2 or l.ndim < 1 or u.ndim < 1:
+        raise UsageError(f"solve: need P (...,n,n), q (...,n), A (...,m,n), l/u (...,m); got shapes "
+                         f"{P.shape}, {q.shape}, {A.shape}, {l.shape}, {u.shape}")
+    n, m = q.shape[-1], l.shape[-1]
+    if P.shape[-2:] != (n, n) or A.shape[-2:] != (m, n) or u.shape[-1] != m:
+        raise UsageError(f"solve: inconsistent shapes P {P.shape}, q {q.shape}, A {A.shape}, l {l.shape}, "
+                         f"u {u.shape}; need P (...,n,n), q (...,n), A (...,m,n), l/u (...,m)")
+    try:
+        jnp.broadcast_shapes(P.shape[:-2], q.shape[:-1], A.shape[:-2], l.shape[:-1], u.shape[:-1])
+    except ValueError:
+        raise UsageError(f"solve: batch axes do not broadcast: P {P.shape}, q {q.shape}, A {A.shape}, "
+                         f"l {l.shape}, u {u.shape}") from None
+    wx = wz = wy = wrho = wscale = None
+    if warm is not None:
+        if getattr(warm, "z", None) is None or getattr(warm, "y", None) is None:
+            raise UsageError("solve: warm start needs z and y (a QPWarmStart(x, z, y) or a QPSolution)")
+        wz = jnp.asarray(warm.z, dtype)
+        wy = jnp.asarray(warm.y, dtype)
+        if wz.shape[-1] != m or wy.shape[-1] != m:
+            raise UsageError(f"solve: warm z {wz.shape} / y {wy.shape} must end in m={m}")
+        if getattr(warm, "x", None) is not None:
+            wx = jnp.asarray(warm.x, dtype)
+            if wx.shape[-1] != n:
+                raise UsageError(f"solve: warm x {wx.shape} must end in n={n}")
+        if getattr(warm, "rho", None) is not None:
+            wrho = jnp.asarray(warm.rho, dtype)
+        sc = tuple(getattr(warm, k, None) for k in ("scale_d", "scale_e", "scale_c"))
+        if settings.warm_scaling and all(v is not None for v in sc):
+            wscale = tuple(jnp.asarray(v, dtype) for v in sc)
+            if wscale[0].shape[-1] != n or wscale[1].shape[-1] != m:
+                raise UsageError(f"solve: warm scale_d {wscale[0].shape} / scale_e {wscale[1].shape} "
+                                 f"must end in n={n} / m={m}")
+    return _solve_jit(P, q, A, l, u, wx, wz, wy, wrho, wscale, settings)

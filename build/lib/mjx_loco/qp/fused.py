@@ -1,0 +1,457 @@
+"""The warm-start solve as ONE fused GPU kernel (Pallas, Triton backend): one program per QP.
+
+Why: `admm._solve_flat` is a chain of XLA ops (Ruiz scaling, K = P + σI + Aᵀ diag(ρ) A,
+batched Cholesky, a triangular solve, S = A K⁻¹ Aᵀ, then one launch chain per ADMM
+iteration). At the controller's size (n = 42..50, m = 50..70) every stage writes its (B, m, m)
+or (B, n, n) intermediates to HBM and reads them back, and the 50-iteration loop streams S
+from HBM once per iteration: 50 × 13-20 kB per QP. That bounds an XLA loop at ~3M QPs/s on
+an H100 before any setup (BENCHMARKS.md, the floor). Here a program loads its QP once
+(P, A, q, l, u: ~17 kB), does every stage in registers, and writes x, z, y and a few
+scalars: ~1 kB. What is left is arithmetic (~1-3 MFLOP per QP, padded to powers of 2).
+
+Scope: only the warm setting (`QPSettings.warm(k)`: no ρ re-estimation, no polishing), in
+float32; the cold default (ρ updates, active-set polishing with an (n+m)² LU) stays on XLA.
+The algorithm is `admm._solve_flat`'s, step for step (same sanitising, Ruiz + cost scaling,
+conditioning guard, lagged proximal centre every `prox_every` iterations, OSQP residuals and
+primal-infeasibility test); only the order of floating-point sums differs. The dense
+factorisation is a right-looking Cholesky, then one forward substitution for L⁻¹ and L⁻¹Aᵀ
+together, both unrolled over the true n (the padded columns are diagonal).
+
+Padding: Triton tensors must have power-of-2 sizes, so QPs are zero-padded to N = 2^⌈log2 n⌉
+columns and M = 2^⌈log2 m⌉ rows (≥ 16). Padded rows are free (±inf bounds), padded columns
+have zero cost and no constraint; they change neither the solution nor the iterates of the
+real entries. (The cost scaling averages over the true n, as the unpadded solver does.)
+
+On a CPU (tests, CI) the same kernel runs through Pallas' interpreter (slow, exact).
+
+Status (session 6, H100, jax 0.11.2; docs/bench/h100-s6/): it compiles and runs. On the
+controller's QPs (n 42, m 58, 50 iterations) it runs at 0.88M / 1.03M QPs/s at 4096 / 16384
+(16 warps), against 0.90M / 1.26M for the XLA program with a warm-started scaling in the same
+run, at the same accuracy. By its own operation count that is ~5 T operations/s, a fifteenth of
+the card's float32 rate: each program walks serial loops (42 Cholesky and 42 L⁻¹ steps, 50
+iterations) of whole-tile operations with a cross-warp reduction in each step, so it is most
+likely bound by latency, not arithmetic or bandwidth (a reading of the count, not a profile). In the open-chain env at 4096 envs it made the step 13 %
+faster than XLA with OSQP's scaling (0.449 against 0.394 of bare physics). Session 7 (H200,
+docs/bench/h200-s7/, no normal rows): closed-chain QPs (n 50, m 58) at 1.04M QPs/s against XLA's
+1.00M at 16384; with 1 iteration instead of 50 it still runs at only 1.20M, so 87 % of its time is
+the setup (Ruiz, Cholesky, L⁻¹, S), the serial loops above. In the closed-chain env at 4096 envs it
+is 7 % faster than XLA, with twice XLA's median closed-loop residual. Not the default
+(`QPSettings.backend` is "xla"): no whole walk has run on it. After those runs the kernel took the
+XLA path's one-pass equilibration and computes L⁻¹Aᵀ by substitution (more accurate on the CPU,
+BENCHMARKS.md "CPU, seventh session"). Session 8 (H100, docs/bench/h100-s8/): 0.94-0.96M QPs/s
+on the closed-chain QPs at 16384, level with XLA's triangular-solve program and 16 % behind its
+blocked-inverse one; the first whole walk on it (1024 flat envs, 9 s) succeeded in 99.7 % with the
+lowest residual of the settings tried (2.7e-4), but the open-chain env ran 2 % slower than XLA.
+`python -m mjx_loco.bench.qp` times it next to the XLA program (rows "fused-wK");
+`experiments/fused_quick.py` is a one-minute check that needs no wheels.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+HIGHEST = jax.lax.Precision.HIGHEST
+
+# Layout of the per-QP statistics row written by the kernel (width _NSTAT).
+_NSTAT = 16
+ST_PRIM, ST_DUAL, ST_EPS_P, ST_EPS_D, ST_FBAD, ST_PINF, ST_FIN_OUT, ST_FIN_IN, ST_INVERTED, ST_RHO = range(10)
+
+
+def _pow2(k: int) -> int:
+    return max(16, 1 << (int(k) - 1).bit_length())
+
+
+def padded_sizes(n: int, m: int) -> tuple[int, int]:
+    """(N, M): the kernel's power-of-2 tile sizes for a QP with n variables and m rows."""
+    return _pow2(n), _pow2(m)
+
+
+def unsupported_reason(settings, dtype) -> str | None:
+    """Why `settings` cannot run on the fused kernel (None if they can)."""
+    if settings.rho_updates:
+        return f"rho_updates={settings.rho_updates!r} (the fused kernel runs the warm setting: rho_updates=())"
+    if settings.polish_rounds:
+        return f"polish_rounds={settings.polish_rounds!r} (the fused kernel runs the warm setting: polish_rounds=0)"
+    if settings.warm_scaling:
+        return "warm_scaling=True (the fused kernel equilibrates from the identity; QPSettings.with_backend)"
+    if jnp.dtype(dtype) != jnp.float32:
+        return f"dtype {jnp.dtype(dtype).name} (the fused kernel is float32 only)"
+    return None
+
+
+def _fin(a):
+    # |a| < inf is False for NaN and ±inf (avoids boolean reductions, which Triton lacks)
+    return jnp.abs(a) < jnp.inf
+
+
+def _allf(b):
+    """all(b) for a 1-D or 2-D bool tile, as a float max/min reduction (Triton has no reduce_and)."""
+    f = b.astype(jnp.float32)
+    while f.ndim > 1:
+        f = jnp.min(f, axis=-1)
+    return jnp.min(f) > 0.5
+
+
+def _anyf(b):
+    f = b.astype(jnp.float32)
+    while f.ndim > 1:
+        f = jnp.max(f, axis=-1)
+    return jnp.max(f) > 0.5
+
+
+def _amax(v):
+    return jnp.max(jnp.abs(v))
+
+
+def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha):
+    """Inside a kernel: `iters` condensed ADMM iterations (admm._admm_loop's body) in segments of
+    `prox_every`, each later segment after a proximal-centre refresh (admm._solve_flat's prox:
+    x_c = x̃(ρz - y), b = L⁻¹(q - σ x_c), c = -(L⁻¹Aᵀ)ᵀ b), as the XLA path schedules them.
+    X = L⁻¹, Bt = L⁻¹Aᵀ, S = Btᵀ Bt. Returns (z, y, y_prev, b)."""
+    inv_rho = 1.0 / rho_vec
+
+    def mv(Mat, v):          # Mat @ v  (contract the last axis)
+        return jnp.sum(Mat * v[None, :], axis=1)
+
+    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
+        return jnp.sum(Mat * v[:, None], axis=0)
+
+    def it(_, c):
+        z, y, _yp, b, cvec = c
+        zt = mv(S, rho_vec * z - y) + cvec
+        v = alpha * zt + (1.0 - alpha) * z
+        zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
+        return zn, y + rho_vec * (v - zn), y, b, cvec
+
+    def refresh(c):
+        z, y, yp, b, _ = c
+        xc = mtv(X, mv(Bt, rho_vec * z - y) - b)
+        b = mv(X, qs - sig * xc)
+        return z, y, yp, b, -mtv(Bt, b)
+
+    carry = (z, y, y, b, -mtv(Bt, b))
+    seg = prox_every if prox_every > 0 else max(iters, 1)
+    first = min(seg, iters)
+    n_full, rest = divmod(iters - first, seg)
+    if first:
+        carry = jax.lax.fori_loop(0, first, it, carry)
+    if n_full:
+        carry = jax.lax.fori_loop(0, n_full, lambda _, c: jax.lax.fori_loop(0, seg, it, refresh(c)), carry)
+    if rest:
+        carry = jax.lax.fori_loop(0, rest, it, refresh(carry))
+    z, y, y_prev, b, _ = carry
+    return z, y, y_prev, b
+
+
+def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
+            x_ref, z_ref, y_ref, st_ref, *, n, m, cfg):
+    from mjx_loco.qp import admm as _a   # constants only (no cycle at import time)
+
+    N = q_ref.shape[-1]
+    M = l_ref.shape[-1]
+    # Pallas-Triton lowering traps (jax 0.11.2, seen on an H200): a unary op (neg) on a constant
+    # fails, and a select whose two cases are both constants gets the predicate's i1 type. So
+    # constants are Python floats, never negated or selected between: bool -> float by astype.
+    big = float(cfg.inf_bound)
+    iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
+    rN = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    cN = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
+
+    def mv(Mat, v):          # Mat @ v  (contract the last axis)
+        return jnp.sum(Mat * v[None, :], axis=1)
+
+    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
+        return jnp.sum(Mat * v[:, None], axis=0)
+
+    def load_pa():
+        P = P_ref[...]
+        A = A_ref[...]
+        P = jnp.where(_fin(P), P, 0.0)
+        P = 0.5 * (P + P.T)
+        A = jnp.where(_fin(A), A, 0.0)
+        return P, A
+
+    # --- sanitise inputs (admm._solve_flat) ----------------------------------------------
+    P_in, A_in = P_ref[...], A_ref[...]
+    q, l, u = q_ref[...], l_ref[...], u_ref[...]
+    fin_in = (_allf(_fin(P_in)) & _allf(_fin(A_in)) & _allf(_fin(q))
+              & _allf(l == l) & _allf(u == u))
+    P, A = load_pa()
+    q = jnp.where(_fin(q), q, 0.0)
+    l = jnp.where(l == l, l, -big)
+    u = jnp.where(u == u, u, big)
+    inverted = _anyf(l > u)
+    lo_inf = l <= -big
+    hi_inf = u >= big
+    l = jnp.minimum(jnp.maximum(l, -big), big)
+    u = jnp.minimum(jnp.maximum(u, -big), big)
+
+    # --- modified Ruiz equilibration + cost scaling (admm._ruiz) --------------------------
+    _limit = _a._limit      # OSQP limit_scaling, the XLA solver's own (one traced operand per select)
+
+    # one pass per step over the ORIGINAL |P|, |A| with the current D, E folded in, the scaling
+    # applied once at the end: admm._ruiz's form (same scaling as OSQP's in-place loop; its
+    # scaled data are one rounding from the exact ones instead of ~20, as on the XLA path)
+    absP, absA = jnp.abs(P), jnp.abs(A)
+
+    def norms(D, E):
+        return (D * jnp.max(absP * D[:, None], axis=0), D * jnp.max(absA * E[:, None], axis=0),
+                E * jnp.max(absA * D[None, :], axis=1))
+
+    def ruiz(_, c):
+        D, E, cs, pc, ac, ar = c
+        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(cs * pc, ac)))
+        Et = 1.0 / jnp.sqrt(_limit(ar))
+        D, E = D * Dt, E * Et
+        pc, ac, ar = norms(D, E)
+        # mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
+        ct = jnp.maximum(_limit(cs * (jnp.sum(pc) / n)), _limit(cs * _amax(q * D)))
+        return D, E, cs / _limit(ct), pc, ac, ar
+
+    ones_N = (iN >= 0).astype(jnp.float32)       # traced ones (loop carries must be IR values)
+    ones_M = (iM >= 0).astype(jnp.float32)
+    D, E, cs = ones_N, ones_M, jnp.max(ones_N)
+    if cfg.scaling:
+        D, E, cs, *_ = jax.lax.fori_loop(0, cfg.scaling, ruiz, (D, E, cs) + norms(D, E))
+    Ps = P * (cs * D[:, None] * D[None, :])
+    As = A * (E[:, None] * D[None, :])
+    qs = q * (cs * D)
+    ls = jnp.where(lo_inf, -big, jnp.minimum(jnp.maximum(E * l, -big), big))
+    us = jnp.where(hi_inf, big, jnp.minimum(jnp.maximum(E * u, -big), big))
+    is_free = lo_inf & hi_inf
+    is_eq = (us - ls < _a.RHO_TOL) & ~is_free
+
+    # --- initial iterate (warm start; zeros for a cold one) --------------------------------
+    wz, wy, wx = wz_ref[...], wy_ref[...], wx_ref[...]
+    z = jnp.where(_fin(wz), wz, 0.0) * E
+    y = jnp.where(_fin(wy), wy, 0.0) * cs / E
+    z = jnp.minimum(jnp.maximum(z, ls), us)
+    xc = jnp.where(_fin(wx), wx, 0.0) / D
+    rho = jnp.max(rho_ref[...])          # the wrapper broadcasts the per-QP ρ over the row
+    rho_vec = jnp.where(is_free, float(cfg.rho_min), jnp.where(is_eq, cfg.rho_eq_scale * rho, rho))
+
+    # --- factor: K = P + σI + Aᵀ diag(ρ) A, L = chol(K), X = L⁻¹ (admm._factor) -----------
+    K0 = Ps + jnp.dot((As * rho_vec[:, None]).T, As, precision=HIGHEST)
+    kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=1))
+    sig = jnp.maximum(kmax / cfg.max_cond, float(cfg.sigma))
+    sig = jnp.where(_fin(sig), sig, float(cfg.sigma))
+    eyeN = (rN == cN).astype(jnp.float32)
+    K = K0 + sig * eyeN
+    pad_diag = ((rN == cN) & (rN >= n)).astype(jnp.float32)   # padded columns: K = σ there
+
+    def chol(j, c):          # right-looking Cholesky, column j
+        Kw, L = c
+        colj = jnp.sum(jnp.where(cN == j, Kw, 0.0), axis=1)
+        d = jnp.sum(jnp.where(iN == j, colj, 0.0))
+        lj = jnp.where(iN >= j, colj / jnp.sqrt(d), 0.0)
+        return Kw - lj[:, None] * lj[None, :], L + jnp.where(cN == j, lj[:, None], 0.0)
+
+    _, L = jax.lax.fori_loop(0, n, chol, (K, pad_diag * jnp.sqrt(sig)))
+    bad = ~_allf(_fin(L))
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.sum(K * eyeN, axis=1)), sig))
+    dK = jnp.where(_fin(dK), dK, 1.0)
+    L = jnp.where(bad, eyeN * dK[None, :], L)
+
+    # Forward substitution on [Aᵀ, I] together, as admm._factor's one triangular solve: row i of
+    # Bt = L⁻¹Aᵀ and of X = L⁻¹. Bt by substitution, not as X·Aᵀ: that product of the explicit
+    # inverse carried ~3x the float32 error of the XLA path into S (tests/test_qp_fused.py).
+    rNM = jax.lax.broadcasted_iota(jnp.int32, (N, M), 0)
+    cMN = jax.lax.broadcasted_iota(jnp.int32, (M, N), 1)
+
+    def tri_inv(i, c):
+        X, Bt = c
+        Li = jnp.sum(jnp.where(rN == i, L, 0.0), axis=0)
+        dii = jnp.sum(jnp.where(iN == i, Li, 0.0))
+        Lm = jnp.where(iN < i, Li, 0.0)
+        row_x = ((iN == i).astype(jnp.float32) - mtv(X, Lm)) / dii
+        row_b = (jnp.sum(jnp.where(cMN == i, As, 0.0), axis=1) - mtv(Bt, Lm)) / dii
+        return jnp.where(rN == i, row_x[None, :], X), jnp.where(rNM == i, row_b[None, :], Bt)
+
+    # padded rows (i >= n): X = σ^-1/2 on the diagonal, Bt = 0 (the padded columns of A are 0)
+    X, Bt = jax.lax.fori_loop(0, n, tri_inv, (pad_diag / jnp.sqrt(sig), (rNM < 0).astype(jnp.float32)))
+    S = jnp.dot(Bt.T, Bt, precision=HIGHEST)           # (M, M)  A K⁻¹ Aᵀ
+
+    def set_q(xc):
+        b = mv(X, qs - sig * xc)                       # L⁻¹ q_eff
+        return b, -mtv(Bt, b)                          # c = -A K⁻¹ q_eff
+
+    def x_from_w(w, b):                                # x̃ = L⁻ᵀ (L⁻¹Aᵀ w - b)
+        return mtv(X, mv(Bt, w) - b)
+
+    # --- ADMM (admm._admm_loop), segments separated by proximal-centre refreshes ----------
+    b, _ = set_q(xc)
+    z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b,
+                                cfg.iters, cfg.prox_every, cfg.alpha)
+    xs = x_from_w(rho_vec * z - y, b)
+
+    # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) --------
+    P0, A0 = load_pa()                                 # unscaled (sanitised) data
+    q0 = jnp.where(_fin(q_ref[...]), q_ref[...], 0.0)
+    dy = y - y_prev
+    ndy = _amax(dy)
+    dyn = dy / jnp.maximum(ndy, _a.DIVISION_TOL)
+    atdy = _amax(mtv(A0, E * dyn))                     # = |D⁻¹ Āᵀ dy| unscaled by columns
+    inf = float("inf")
+    zeros_M = ones_M - ones_M
+    sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, inf, zeros_M), us * jnp.maximum(dyn, 0.0))
+                  + jnp.where(lo_inf, jnp.where(dyn < 0, inf, zeros_M), ls * jnp.minimum(dyn, 0.0)))
+    pinf = (ndy > 1e-6) & (atdy < cfg.eps_prim_inf) & (sup < -cfg.eps_prim_inf)
+
+    # --- unscale, make finite, residuals on the unscaled data -----------------------------
+    x = D * xs
+    zu = z / E
+    yu = E * y / cs
+    fin_out = _allf(_fin(x)) & _allf(_fin(zu)) & _allf(_fin(yu))
+    x = jnp.minimum(jnp.maximum(jnp.where(_fin(x), x, 0.0), -big), big)
+    zu = jnp.minimum(jnp.maximum(jnp.where(_fin(zu), zu, 0.0), l), u)
+    yu = jnp.minimum(jnp.maximum(jnp.where(_fin(yu), yu, 0.0), -big), big)
+    Ax = mv(A0, x)
+    Px = mv(P0, x)
+    Aty = mtv(A0, yu)
+    prim = _amax(Ax - zu)
+    dual = _amax(Px + q0 + Aty)
+    prim = jnp.where(_fin(prim), prim, big)
+    dual = jnp.where(_fin(dual), dual, big)
+    eps_p = cfg.eps_abs + cfg.eps_rel * jnp.maximum(_amax(Ax), _amax(zu))
+    eps_d = cfg.eps_abs + cfg.eps_rel * jnp.maximum(jnp.maximum(_amax(Px), _amax(Aty)), _amax(q0))
+
+    x_ref[...] = x
+    z_ref[...] = zu
+    y_ref[...] = yu
+    iS = jax.lax.broadcasted_iota(jnp.int32, (_NSTAT,), 0)
+    vals = ((ST_PRIM, prim), (ST_DUAL, dual), (ST_EPS_P, eps_p), (ST_EPS_D, eps_d),
+            (ST_FBAD, bad.astype(jnp.float32)), (ST_PINF, pinf.astype(jnp.float32)),
+            (ST_FIN_OUT, fin_out.astype(jnp.float32)), (ST_FIN_IN, fin_in.astype(jnp.float32)),
+            (ST_INVERTED, inverted.astype(jnp.float32)), (ST_RHO, rho))
+    st = (iS < 0).astype(jnp.float32)                # traced zeros
+    for k, v in vals:
+        st = jnp.where(iS == k, v, st)
+    st_ref[...] = st
+
+
+def _pad(a, shape, value=0.0):
+    """Zero-pad (or `value`-pad) the trailing axes of a batch to the kernel's tile `shape`, as float32."""
+    widths = [(0, 0)] + [(0, s - d) for s, d in zip(shape, a.shape[1:])]
+    a = a.astype(jnp.float32)
+    return jnp.pad(a, widths, constant_values=value) if any(w for _, w in widths) else a
+
+
+@functools.lru_cache(maxsize=None)
+def _has_gpu_backend() -> bool:
+    return jax.default_backend() == "gpu"
+
+
+def _program_specs(settings, interpret):
+    """One program per QP: (interpret, vector BlockSpec, matrix BlockSpec, pallas_call kwargs)."""
+    from jax.experimental import pallas as pl
+
+    if interpret is None:
+        interpret = not _has_gpu_backend()
+    vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))            # noqa: E731
+    mat = lambda r, c: pl.BlockSpec((None, r, c), lambda i: (i, 0, 0))   # noqa: E731
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+        kw["compiler_params"] = plt.CompilerParams(num_warps=settings.pallas_warps, num_stages=1)
+    return interpret, vec, mat, kw
+
+
+def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=None):
+    """Run the fused kernel on flat float32 batches: P (B,n,n), q (B,n), A (B,m,n), l/u (B,m),
+    warm wx (B,n), wz/wy (B,m) (zeros = cold), rho (B,).
+
+    Returns x (B,n), z (B,m), y (B,m) (unscaled, finite) and a (B, 16) statistics array
+    (columns ST_*). `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere.
+    """
+    from jax.experimental import pallas as pl
+
+    Bn, n = q.shape
+    m = l.shape[-1]
+    N, M = padded_sizes(n, m)
+    big = jnp.float32(settings.inf_bound)
+    f32 = jnp.float32
+
+    args = (_pad(P, (N, N)), _pad(q, (N,)), _pad(A, (M, N)), _pad(l, (M,), -big), _pad(u, (M,), big),
+            _pad(wx, (N,)), _pad(wz, (M,)), _pad(wy, (M,)),
+            jnp.broadcast_to(rho.astype(f32)[:, None], (Bn, _NSTAT)))
+    interpret, vec, mat, kw = _program_specs(settings, interpret)
+    # the kernel reads its static numbers off the (frozen) settings, with the resolved cond cap
+    kernel = functools.partial(_kernel, n=n, m=m, cfg=dataclasses.replace(settings, max_cond=float(max_cond)))
+    x, z, y, st = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, N), f32), jax.ShapeDtypeStruct((Bn, M), f32),
+                   jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
+        grid=(Bn,),
+        in_specs=[mat(N, N), vec(N), mat(M, N), vec(M), vec(M), vec(N), vec(M), vec(M), vec(_NSTAT)],
+        out_specs=(vec(N), vec(M), vec(M), vec(_NSTAT)),
+        interpret=interpret,
+        name="mjx_loco_qp_warm",
+        **kw,
+    )(*args)
+    return x[:, :n], z[:, :m], y[:, :m], st
+
+
+# ------------------------------------------------------------------------------------------
+# The ADMM iterations alone as one kernel per QP (QPSettings.loop="pallas").
+#
+# Why: on an H100 (session 8, BENCHMARKS.md) XLA's setup stages are fast batched ops, but its
+# 50-iteration loop takes 361 ns per QP: each iteration is a launch chain that streams S
+# (15.3 kB at m = 58) from HBM, 2.1 TB/s. The whole-solve kernel above keeps S on chip and took
+# 2.6 ns per QP-iteration against XLA's 5.6 on the H200 (session 7, by iteration count), but its
+# serial setup loops make it no faster overall. This kernel takes the XLA setup's products
+# (S, L⁻¹Aᵀ, L⁻¹, c, b) and runs only the loop, with the same proximal refreshes: one read of
+# ~35 kB per QP, then arithmetic. Prediction before timing: ~130-190 ns per QP for 50 iterations
+# (H100), so ~170 ns saved of the controller's ~600. Not yet run on a GPU.
+
+def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
+                 zo_ref, yo_ref, ypo_ref, bo_ref, *, iters, prox_every, alpha):
+    S, Bt, X = S_ref[...], Bt_ref[...], X_ref[...]
+    qs, b = qs_ref[...], b_ref[...]
+    z, y = z_ref[...], y_ref[...]
+    rho_vec, ls, us = rv_ref[...], l_ref[...], u_ref[...]
+    sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
+    z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha)
+    zo_ref[...] = z
+    yo_ref[...] = y
+    ypo_ref[...] = y_prev
+    bo_ref[...] = b
+
+
+def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpret=None):
+    """`settings.iters` ADMM iterations (with the proximal refresh every `prox_every`, no ρ
+    updates) on flat float32 batches of admm._factor's products: S (B,m,m), Bt = L⁻¹Aᵀ (B,n,m),
+    Linv (B,n,n), the scaled q (B,n), b (B,n), the scaled iterate z, y (B,m), rho_vec, ls, us
+    (B,m), σ (B,). Returns (z, y, y_prev, b), as admm._solve_flat's loop leaves them.
+    `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = qs.shape
+    m = ls.shape[-1]
+    N, M = padded_sizes(n, m)
+    f32 = jnp.float32
+    big = float(settings.inf_bound)
+
+    # padded rows: free (±big), ρ = 1, S = 0 there, so their z and y stay 0; padded columns: 0
+    args = (_pad(S, (M, M)), _pad(Bt, (N, M)), _pad(Linv, (N, N)), _pad(qs, (N,)), _pad(b, (N,)),
+            _pad(z, (M,)), _pad(y, (M,)), _pad(rho_vec, (M,), 1.0), _pad(ls, (M,), -big), _pad(us, (M,), big),
+            jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)))
+    interpret, vec, mat, kw = _program_specs(settings, interpret)
+    kernel = functools.partial(_loop_kernel, iters=int(settings.iters), prox_every=int(settings.prox_every),
+                               alpha=float(settings.alpha))
+    zo, yo, ypo, bo = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, M), f32),
+                   jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, N), f32)),
+        grid=(Bn,),
+        in_specs=[mat(M, M), mat(N, M), mat(N, N), vec(N), vec(N), vec(M), vec(M), vec(M), vec(M), vec(M),
+                  vec(_NSTAT)],
+        out_specs=(vec(M), vec(M), vec(M), vec(N)),
+        interpret=interpret,
+        name="mjx_loco_qp_loop",
+        **kw,
+    )(*args)
+    return zo[:, :m], yo[:, :m], ypo[:, :m], bo[:, :n]
