@@ -106,6 +106,14 @@ def _amax(v):
     return jnp.max(jnp.abs(v))
 
 
+def _kmv(Mat, v):            # in a kernel: Mat @ v (contract the last axis), elementwise + sum
+    return jnp.sum(Mat * v[None, :], axis=1)
+
+
+def _kmtv(Mat, v):           # in a kernel: Mat^T @ v (contract the first axis)
+    return jnp.sum(Mat * v[:, None], axis=0)
+
+
 def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha):
     """Inside a kernel: `iters` condensed ADMM iterations (admm._admm_loop's body) in segments of
     `prox_every`, each later segment after a proximal-centre refresh (admm._solve_flat's prox:
@@ -113,11 +121,7 @@ def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, al
     X = L⁻¹, Bt = L⁻¹Aᵀ, S = Btᵀ Bt. Returns (z, y, y_prev, b)."""
     inv_rho = 1.0 / rho_vec
 
-    def mv(Mat, v):          # Mat @ v  (contract the last axis)
-        return jnp.sum(Mat * v[None, :], axis=1)
-
-    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
-        return jnp.sum(Mat * v[:, None], axis=0)
+    mv, mtv = _kmv, _kmtv
 
     def it(_, c):
         z, y, _yp, b, cvec = c
@@ -161,11 +165,7 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     rN = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
     cN = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
 
-    def mv(Mat, v):          # Mat @ v  (contract the last axis)
-        return jnp.sum(Mat * v[None, :], axis=1)
-
-    def mtv(Mat, v):         # Mat^T @ v  (contract the first axis)
-        return jnp.sum(Mat * v[:, None], axis=0)
+    mv, mtv = _kmv, _kmtv
 
     def load_pa():
         P = P_ref[...]
