@@ -37,10 +37,10 @@ from mjx_loco.planner import HeuristicPlanner, PlannerConfig
 def row_groups(ctrl: E.TSIDController) -> list[tuple[str, int]]:
     """(name, rows) in tsid.build_qp's row order."""
     info, tm, cfg = ctrl.tm.info, ctrl.tm, ctrl.tcfg
-    P = tm.n_points
+    P = tm.force_points(cfg)
     groups = [("dynamics", len(info.unactuated_dofs))]
     if cfg.contact_mode == "hard":
-        groups.append(("contact", 12))
+        groups.append(("contact", 6 if cfg.single_stance else 12))
     groups += [("loop", tm.n_lambda), ("friction", 4 * P), ("normal", P if cfg.normal_rows else 0),
                ("torque", len(info.actuator_dofs))]
     assert sum(g[1] for g in groups) == tm.rows(cfg), (groups, tm.rows(cfg))

@@ -22,6 +22,12 @@ Since session 8 it also times the loop alone as one Pallas kernel per QP (`admm_
 qp/fused.py loop_call), and the whole solve at the controller's setting (one Ruiz step from the
 warm start's scaling, blocked inverse) with XLA's loop and with the kernel
 (`controller_setting_50_loop_{xla,pallas}`). Off the GPU the kernel is interpreted (slow).
+
+Since session 9 it times `admm.chol_inv_blocked` (QPSettings.triangular="blocked_chol"): L⁻¹
+straight from K by a recursive blocked Cholesky, so no library Cholesky runs
+(`alt_chol_inv_blocked_and_LinvAt_from_K` against `cholesky` + `alt_blocked_Linv_and_LinvAt`),
+in the whole warm solve and at the controller's setting (`..._blocked_chol` rows), with its
+accuracy ‖L⁻¹KL⁻ᵀ − I‖∞ next to the library Cholesky + trsm's.
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ import jax.numpy as jnp
 
 from mjx_loco.bench.qp import _time_solve
 from mjx_loco.qp import admm
-from mjx_loco.qp.admm import tri_inv_blocked
+from mjx_loco.qp.admm import chol_inv_blocked, tri_inv_blocked
 
 HIGHEST = jax.lax.Precision.HIGHEST
 
@@ -103,6 +109,9 @@ def main(argv=None):
     sform = jax.jit(lambda W: jnp.einsum("bki,bkj->bij", W[..., :m], W[..., :m], precision=HIGHEST))
     blocked = jax.jit(lambda L, A: (lambda X: (jnp.einsum("bij,bkj->bik", X, A, precision=HIGHEST), X))(
         tri_inv_blocked(L)))
+    # session 9: L⁻¹ straight from K (no library Cholesky), then L⁻¹Aᵀ: replaces cholesky + blocked
+    chol_blocked = jax.jit(lambda K, A: (lambda X: (jnp.einsum("bij,bkj->bik", X, A, precision=HIGHEST), X))(
+        chol_inv_blocked(K)))
 
     Ps, qs, As = ruiz(P, q, A)
     K = kform(Ps, As, rho_vec)
@@ -115,15 +124,17 @@ def main(argv=None):
     loop = jax.jit(lambda F, z, y: admm._admm_loop(F, z, y, rho_vec, lo, hi, a.iters, st, y)[:2])
     z0, y0 = jnp.zeros((B, m)), jnp.zeros((B, m))
     whole = {(k, t): jax.jit(lambda P, q, A, l, u, k=k, t=t: admm.solve(
-        P, q, A, l, u, admm.QPSettings.warm(k, triangular=t)).x) for k in (a.iters, 1) for t in ("trsm", "blocked")}
+        P, q, A, l, u, admm.QPSettings.warm(k, triangular=t)).x) for k in (a.iters, 1)
+        for t in ("trsm", "blocked", "blocked_chol")}
     # the controller's setting (control.tsid.controller_qp_settings: one Ruiz step from the warm
     # start's scaling, blocked inverse), warm-started from a solve of the same QPs, with XLA's loop
     # and with the loop kernel (QPSettings.loop="pallas", qp/fused.py loop_call)
     from mjx_loco.qp import fused
     ctrl = admm.QPSettings.warm(a.iters, scaling=1, warm_scaling=True, triangular="blocked")
     prev = jax.block_until_ready(admm.solve(P, q, A, lo, hi, admm.QPSettings.warm(a.iters)))
-    ctrl_fns = {lp: jax.jit(lambda P, q, A, l, u, w, lp=lp: admm.solve(
-        P, q, A, l, u, dataclasses.replace(ctrl, loop=lp), warm=w).x) for lp in ("xla", "pallas")}
+    ctrl_fns = {f"loop_{lp}{'' if t == 'blocked' else '_' + t}": jax.jit(lambda P, q, A, l, u, w, lp=lp, t=t: admm.solve(
+        P, q, A, l, u, dataclasses.replace(ctrl, loop=lp, triangular=t), warm=w).x)
+        for t in ("blocked", "blocked_chol") for lp in ("xla", "pallas")}
     loopk = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y, rho_vec,
                                                      lo, hi, F.sig, st)[:2])
 
@@ -135,9 +146,10 @@ def main(argv=None):
                            (f"admm_loop_{a.iters}", loop, (F, z0, y0)),
                            (f"admm_loop_{a.iters}_kernel", loopk, (F, z0, y0)),
                            ("alt_blocked_Linv_and_LinvAt", blocked, (L, As)),
+                           ("alt_chol_inv_blocked_and_LinvAt_from_K", chol_blocked, (K, As)),
                            *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
                              for (k, t) in whole),
-                           *((f"controller_setting_{a.iters}_loop_{lp}", fn, (P, q, A, lo, hi, prev))
+                           *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
                              for lp, fn in ctrl_fns.items())):
         med, first = timed(fn, *args, reps=a.reps)
         rows[name] = {"ms": med * 1e3, "ns_per_qp": med / B * 1e9, "first_call_s": first}
@@ -147,7 +159,13 @@ def main(argv=None):
     Linv_t = W[..., m:]
     Bt_b, Linv_b = blocked(L, As)
     err = lambda X: float(jnp.max(jnp.abs(jnp.einsum("bij,bjk->bik", X, L, precision=HIGHEST) - eye)))  # noqa: E731
+    Bt_c, Linv_c = chol_blocked(K, As)
+    # L of the library Cholesky differs from the blocked one by rounding; K-based check for it
+    kerr = float(jnp.max(jnp.abs(jnp.einsum("bij,bjk,blk->bil", Linv_c, K, Linv_c, precision=HIGHEST) - eye)))
+    kerr_t = float(jnp.max(jnp.abs(jnp.einsum("bij,bjk,blk->bil", Linv_t, K, Linv_t, precision=HIGHEST) - eye)))
     acc = {"trsm_LinvL_minus_I": err(Linv_t), "blocked_LinvL_minus_I": err(Linv_b),
+           "chol_blocked_LinvKLinvT_minus_I": kerr, "trsm_LinvKLinvT_minus_I": kerr_t,
+           "max_abs_diff_LinvAt_chol_blocked": float(jnp.max(jnp.abs(Bt_c - W[..., :m]))),
            "max_abs_diff_LinvAt": float(jnp.max(jnp.abs(Bt_b - W[..., :m]))),
            "max_abs_LinvAt": float(jnp.max(jnp.abs(W[..., :m])))}
     print(json.dumps(acc))

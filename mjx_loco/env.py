@@ -80,7 +80,7 @@ from mjx_loco import terrain as T
 from mjx_loco.control import trajectories as traj
 from mjx_loco.control import tsid as tsid_lib
 from mjx_loco.qp import QPSettings
-from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS
+from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, TRIANGULAR as QP_TRIANGULAR
 from mjx_loco.common import UsageError, check, choice
 
 TERM_NAMES = ("vx", "vy", "swx", "swy", "swz", "swh", "swf", "a")   # eq. (9), in the order of w
@@ -141,7 +141,10 @@ class EnvConfig:
     closed_chain: bool = True
     pd_kp: float = 300.0
     pd_kd: float = 10.0
-    tsid: tsid_lib.TSIDConfig = tsid_lib.TSIDConfig()
+    # single_stance: the gait has exactly one stance foot at every ms (Gait.phase.stance, one-hot
+    # to the TSID), so the QP carries only that foot's forces: the same solution as the both-feet
+    # form (tests/test_qp_controller.py), with n 50 -> 38 and m 58 -> 42 on the closed chain.
+    tsid: tsid_lib.TSIDConfig = tsid_lib.TSIDConfig(single_stance=True)
     qp: QPSettings = tsid_lib.controller_qp_settings()   # per-ms solve, warm-started from the previous ms
     qp_reset: QPSettings = tsid_lib.reset_qp_settings()  # the cold solve at reset (the first warm start)
     # The solve of the first ms after each policy tick, where the new action moves the swing and
@@ -851,16 +854,22 @@ def add_qp_cli(p) -> None:
                    help="Ruiz equilibration steps per solve (QPSettings.scaling; default 10)")
     p.add_argument("--qp-warm-scaling", action=argparse.BooleanOptionalAction, default=None,
                    help="start each solve's equilibration from the last ms's (QPSettings.warm_scaling; XLA only)")
-    p.add_argument("--qp-triangular", default=None, choices=("trsm", "blocked", "auto"),
-                   help="how the factorisation gets L^-1 (QPSettings.triangular; controller default auto = blocked on a GPU)")
+    p.add_argument("--qp-triangular", default=None, choices=QP_TRIANGULAR,
+                   help="how the factorisation gets L^-1 (QPSettings.triangular; controller default auto = blocked_chol on a GPU, trsm elsewhere)")
+    p.add_argument("--single-stance", action=argparse.BooleanOptionalAction, default=None,
+                   help="the QP carries only the stance foot's forces (TSIDConfig.single_stance: the same "
+                        "solution, n 42 -> 30 and m 50 -> 34 on the open chain)")
     p.add_argument("--qp-loop", default=None, choices=("xla", "pallas", "auto"),
-                   help="the ADMM iterations as XLA ops (default) or one Pallas kernel per QP (QPSettings.loop; experimental)")
+                   help="the ADMM iterations as XLA ops or one Pallas kernel per QP (QPSettings.loop; controller default auto = the kernel on a GPU)")
 
 
 def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
     """cfg with the flags of add_qp_cli applied."""
     check(args.qp_backend in (None,) + QP_BACKENDS,
           f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
-    return cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
-                       ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
-                       loop=args.qp_loop)
+    cfg = cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
+                      ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
+                      loop=args.qp_loop)
+    if args.single_stance is not None:
+        cfg = cfg.with_tsid(single_stance=args.single_stance)
+    return cfg

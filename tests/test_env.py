@@ -283,8 +283,9 @@ def test_residual_trace_row_groups_cover_the_qp(env):
         names = [g for g, _ in c.groups]
         assert sum(r for _, r in c.groups) == c.tm.rows(cfg.tsid)
         assert names[:2] == (["dynamics", "contact"] if mode == "hard" else ["dynamics", "loop"])
-        assert dict(c.groups)["friction"] == 4 * c.tm.n_points
-        assert dict(c.groups)["normal"] == (c.tm.n_points if normal else 0)
+        assert cfg.tsid.single_stance and c.tm.force_points(cfg.tsid) == c.tm.n_points // 2   # the env's default
+        assert dict(c.groups)["friction"] == 4 * c.tm.force_points(cfg.tsid)
+        assert dict(c.groups)["normal"] == (c.tm.force_points(cfg.tsid) if normal else 0)
         assert set(c.metrics0()) >= {"trace/friction_tick", "trace/all_rest_max", "qp/prim_res"}
     with pytest.raises(UsageError, match="contact_mode='firm'"):
         env.cfg.with_tsid(contact_mode="firm")

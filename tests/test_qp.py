@@ -362,7 +362,7 @@ def test_tri_inv_blocked_is_the_inverse():
     hit the leaf size, on Cholesky factors of matrices with cond up to 1e6 (the solver's float32
     cap), L⁻¹L = I to float32 accuracy, and it agrees with solve_triangular within the same."""
     import jax
-    from mjx_loco.qp.admm import tri_inv_blocked
+    from mjx_loco.qp.admm import chol_inv_blocked, tri_inv_blocked
 
     rng = np.random.default_rng(5)
     for k in (1, 7, 8, 9, 30, 50):
@@ -380,19 +380,33 @@ def test_tri_inv_blocked_is_the_inverse():
         # float32 error of a triangular inverse grows with cond(L) = 1e3 here: both methods alike
         assert e_blk <= 10 * max(e_trsm, 1e-6), (k, e_blk, e_trsm)
         assert e_blk < 1e-2, (k, e_blk)
+        # chol_inv_blocked (triangular="blocked_chol"): L⁻¹ from K itself, no library Cholesky;
+        # measured against the float64 inverse like the library Cholesky + solve_triangular
+        Kf = jnp.asarray(K, jnp.float32)
+        X_chol = np.asarray(chol_inv_blocked(Kf), np.float64)
+        L_lib = jnp.linalg.cholesky(Kf)
+        X_lib = np.asarray(jax.scipy.linalg.solve_triangular(L_lib, jnp.broadcast_to(jnp.eye(k), L.shape), lower=True))
+        e_chol, e_lib = np.abs(X_chol - X_ref).max() / scale, np.abs(X_lib - X_ref).max() / scale
+        assert np.allclose(np.triu(X_chol, 1), 0.0)
+        assert e_chol <= 10 * max(e_lib, 1e-6), (k, e_chol, e_lib)
+    # not positive definite: non-finite (the solver's failure flag), never a silent wrong factor
+    Kbad = jnp.asarray(np.diag([1.0, 2.0, -1.0] + [1.0] * 9)[None], jnp.float32)
+    assert not np.isfinite(np.asarray(chol_inv_blocked(Kbad))).all()
 
 
-def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default):
-    """The whole cold default solve with QPSettings(triangular="blocked") meets the accuracy
-    target against OSQP, within 2x of the default (trsm) solve's median error, with no failure flags."""
+@pytest.mark.parametrize("triangular", ["blocked", "blocked_chol"])
+def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default, triangular):
+    """The whole cold default solve with QPSettings(triangular="blocked" / "blocked_chol") meets
+    the accuracy target against OSQP, within 2x of the default (trsm) solve's median error, with
+    no failure flags."""
     b, r = tsid_batch
-    blk = solve(*b.as_f32().arrays, QPSettings(triangular="blocked"))
+    blk = solve(*b.as_f32().arrays, QPSettings(triangular=triangular))
     e_blk, e_trsm = ref.rel_err(blk.x, r.x), ref.rel_err(tsid_default.x, r.x)
     assert np.isfinite(np.asarray(blk.x)).all()
     assert np.median(e_blk) <= 1e-3 and np.percentile(e_blk, 99) <= 1e-2
     assert np.median(e_blk) <= 2 * np.median(e_trsm) + 1e-6
     assert (np.asarray(blk.flags) & FLAGS_FAILED == 0).all()
-    with pytest.raises(UsageError, match="QPSettings.triangular='lu'; allowed: trsm, blocked, auto"):
+    with pytest.raises(UsageError, match="QPSettings.triangular='lu'; allowed: trsm, blocked, blocked_chol, auto"):
         QPSettings(triangular="lu").validate()
 
 
@@ -472,7 +486,10 @@ def test_setup_breakdown_probe_runs(tmp_path):
     out = tmp_path / "s.json"
     setup_breakdown.main(["--batch", "8", "--n", "10", "--m", "12", "--iters", "2", "--reps", "1", "--out", str(out)])
     res = json.loads(out.read_text())
-    assert {"ruiz_10", "ruiz_10_rewriting_loop", "trsm_[At,I]", "whole_warm_2_blocked"} <= set(res["rows"])
+    assert {"ruiz_10", "ruiz_10_rewriting_loop", "trsm_[At,I]", "whole_warm_2_blocked",
+            "alt_chol_inv_blocked_and_LinvAt_from_K", "controller_setting_2_loop_xla_blocked_chol"} <= set(res["rows"])
     acc = res["accuracy"]
     assert acc["trsm_LinvL_minus_I"] < 1e-4 and acc["blocked_LinvL_minus_I"] < 1e-4
+    assert acc["chol_blocked_LinvKLinvT_minus_I"] <= 10 * max(acc["trsm_LinvKLinvT_minus_I"], 1e-6)
+    assert acc["max_abs_diff_LinvAt_chol_blocked"] <= 1e-4 * max(1.0, acc["max_abs_LinvAt"])
     assert acc["max_abs_diff_LinvAt"] <= 1e-4 * max(1.0, acc["max_abs_LinvAt"])

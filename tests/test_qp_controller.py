@@ -88,3 +88,34 @@ def test_cold_default_accuracy_on_controller_qps():
     assert np.isfinite(x).all()
     err = ref.rel_err(x, r.x)
     assert np.median(err) <= 1e-3 and np.percentile(err, 99) <= 1e-2, (np.median(err), np.percentile(err, 99))
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_single_stance_form_is_the_same_qp(closed):
+    """TSIDConfig.single_stance (only the stance foot's forces, no swing-foot equality rows) has
+    the both-feet QP's solution (OSQP at eps 1e-9 on both): same qdd, the stance foot's forces,
+    loop forces and objective, with n - 12 variables and m - 16 rows; the env's tsid_step output
+    scatters the forces back to all points. Double support is refused for it."""
+    from mjx_loco.common import UsageError
+
+    mix = ("single_left", "single_right")
+    both, single = TSIDConfig(), TSIDConfig(single_stance=True)
+    tm = context(closed).tm
+    assert (tm.n_vars(single), tm.rows(single)) == (tm.n_x - 12, tm.rows(both) - 16)
+    assert tm.rows(TSIDConfig(single_stance=True, contact_mode="hard")) == tm.rows(TSIDConfig(contact_mode="hard")) - 22
+    b0 = controller_batch(8, seed=3, closed_chain=closed, stance_mix=mix, cfg=both)
+    b1 = controller_batch(8, seed=3, closed_chain=closed, stance_mix=mix, cfg=single)
+    assert b1.q.shape == (8, tm.n_vars(single)) and b1.l.shape == (8, tm.rows(single))
+    x0 = ref.osqp_solve(*b0.arrays, eps=1e-9).x
+    x1 = ref.osqp_solve(*b1.arrays, eps=1e-9).x
+    nv = tm.nv
+    f0 = x0[:, nv:nv + 24].reshape(-1, 2, 4, 3)
+    st = np.array([0 if tsid_like.VARIANTS[v] == "single_left" else 1 for v in b0.variant])
+    assert set(st) == {0, 1}
+    scale = max(1.0, np.abs(x0).max())
+    np.testing.assert_allclose(x1[:, :nv], x0[:, :nv], atol=1e-6 * scale)
+    np.testing.assert_allclose(x1[:, nv:nv + 12], f0[np.arange(8), st].reshape(8, 12), atol=1e-6 * scale)
+    np.testing.assert_allclose(x1[:, nv + 12:], x0[:, nv + 24:], atol=1e-6 * scale)
+    assert np.abs(f0[np.arange(8), 1 - st]).max() < 1e-6 * scale      # the both-feet form's swing forces
+    with pytest.raises(UsageError, match="single_stance needs one stance foot"):
+        controller_batch(4, cfg=single)

@@ -228,7 +228,7 @@ def model_counts(env: LocoEnv) -> dict:
            "hfield_cells": int(env.tcfg.nx * env.tcfg.ny)}
     if tm is not None:
         qp = env.cfg.qp
-        out.update({"qp_n": int(tm.n_x), "qp_m": int(tm.rows(env.cfg.tsid)), "qp_iters": int(qp.iters),
+        out.update({"qp_n": int(tm.n_vars(env.cfg.tsid)), "qp_single_stance": bool(env.cfg.tsid.single_stance), "qp_m": int(tm.rows(env.cfg.tsid)), "qp_iters": int(qp.iters),
                     "qp_tick_iters": None if env.cfg.qp_tick is None else int(env.cfg.qp_tick.iters),
                     "qp_ruiz_iters": int(qp.scaling), "qp_warm_scaling": bool(qp.warm_scaling),
                     "qp_triangular": qp.triangular, "qp_loop": qp.loop,
@@ -270,7 +270,7 @@ def floor_counts(env: LocoEnv, state_avals, controlled: bool) -> dict:
         qp = (ruiz * 4 * (n * n + mm * n) + 2 * mm * n * n + n**3 / 3 + 2 * n * n * mm + 2 * mm * mm * n
               + it * (2 * mm * mm + 12 * mm) + 6 * (mm * n + n * n))
         k_task = 18 + len(env.info.leg_dofs)   # base 6, feet 2 x 6, posture
-        n_pts = 3 * int(env.controller.tm.n_points)
+        n_pts = 3 * int(env.controller.tm.force_points(env.cfg.tsid))
         # TSID assembly: J'WJ of the task rows, dynamics rows [M, -Jc'], torque map, f_c* least squares
         asm = 2 * k_task * nv * nv + 2 * k_task * nv + 2 * mm * n + 2 * 6 * 6 * n_pts + 6**3 + 2 * nv * n
         f["qp"] = S * qp

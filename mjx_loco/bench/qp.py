@@ -31,8 +31,9 @@ The "warm" rows run the XLA program (QPSettings.backend='xla'); with --warm-back
 xla,pallas (the default on a GPU) "fused-wK" rows run the same settings as one fused Pallas
 kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps), and a "loopk" row
 the warm settings with only the ADMM iterations as one Pallas kernel per QP (QPSettings.loop=
-"pallas"); the controller runs the XLA program unless its backend or loop is set
-(EnvConfig.with_qp(backend=..., loop=...)).
+"pallas"). The controller runs XLA's setup with the loop kernel on a GPU (its loop="auto",
+since session 9), i.e. the "loopk" row, and XLA's loop elsewhere ("warm"); EnvConfig.with_qp(
+backend=..., loop=...) changes it.
 
 The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
 few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the
@@ -67,6 +68,7 @@ class _ArgParser(argparse.ArgumentParser):
 
 
 def _parse(argv):
+    from mjx_loco.qp.admm import TRIANGULAR
     p = _ArgParser(prog="python -m mjx_loco.bench.qp", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--batches", default=None, help="comma-separated batch sizes (default 4096,8192,16384)")
@@ -77,6 +79,9 @@ def _parse(argv):
     p.add_argument("--closed-chain", action="store_true", help="--source controller: the closed-chain robot")
     p.add_argument("--normal-rows", action=argparse.BooleanOptionalAction, default=None,
                    help="--source controller: TSIDConfig.normal_rows, the 8 normal-force rows (default off)")
+    p.add_argument("--single-stance", action="store_true",
+                   help="--source controller: TSIDConfig.single_stance, only the stance foot's forces "
+                        "(left and right single support; n 42 -> 30, m 50 -> 34 open chain)")
     p.add_argument("--pool", type=int, default=None, help="unique QPs generated (default 1024)")
     p.add_argument("--osqp-n", type=int, default=None, help="QPs timed with OSQP (default 500)")
     p.add_argument("--reps", type=int, default=None, help="timed calls per setting (default 5)")
@@ -91,9 +96,9 @@ def _parse(argv):
     p.add_argument("--matvec", default=None, choices=("einsum", "reduce"),
                    help="QPSettings.matvec for both settings (speed only; default: the settings' own)")
     p.add_argument("--unroll", type=int, default=None, help="QPSettings.unroll for both settings (speed only)")
-    p.add_argument("--triangular", default=None, choices=("trsm", "blocked", "auto"),
+    p.add_argument("--triangular", default=None, choices=TRIANGULAR,
                    help="QPSettings.triangular for the XLA rows (speed only; default: the settings' own: "
-                        "trsm cold, auto = blocked on a GPU warm)")
+                        "trsm cold, auto = blocked_chol on a GPU warm)")
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
@@ -139,6 +144,7 @@ def _parse(argv):
     check(not (a.closed_chain and a.source == "tsid_like"), "--closed-chain: only with --source controller")
     check(not (a.normal_rows is not None and a.source == "tsid_like"),
           "--normal-rows/--no-normal-rows: only with --source controller")
+    check(not (a.single_stance and a.source == "tsid_like"), "--single-stance: only with --source controller")
     return a
 
 
@@ -151,7 +157,7 @@ def _have_mjx() -> bool:
 
 
 def make_pool(source: str, n: int, seed: int, accel_box: bool = False, closed_chain: bool = False,
-              normal_rows: bool | None = None):
+              normal_rows: bool | None = None, single_stance: bool = False):
     """`n` QPs (tsid_like.QPBatch, float64) from `source`, and a one-line description of them."""
     if source == "controller":
         if not _have_mjx():
@@ -160,10 +166,13 @@ def make_pool(source: str, n: int, seed: int, accel_box: bool = False, closed_ch
         from mjx_loco.qp import controller_qps
 
         chain = "closed" if closed_chain else "open"
-        cfg = TSIDConfig() if normal_rows is None else TSIDConfig(normal_rows=normal_rows)
-        return (controller_qps.controller_batch(n, seed=seed, closed_chain=closed_chain, cfg=cfg),
+        kw = {} if normal_rows is None else {"normal_rows": normal_rows}
+        cfg = TSIDConfig(single_stance=single_stance, **kw)
+        mix = ("single_left", "single_right") if single_stance else True
+        return (controller_qps.controller_batch(n, seed=seed, closed_chain=closed_chain, cfg=cfg, stance_mix=mix),
                 f"mjx_loco.qp.controller_qps.controller_batch ({chain} chain, TSIDConfig() defaults"
-                + ("" if normal_rows is None else f" but normal_rows={normal_rows}") + ")")
+                + ("" if normal_rows is None else f" but normal_rows={normal_rows}")
+                + (", single_stance=True: left / right single support" if single_stance else "") + ")")
     from mjx_loco.qp import tsid_like
 
     return (tsid_like.generate(n, seed=seed, accel_box=accel_box),
@@ -295,7 +304,9 @@ def _main(argv: Sequence[str] | None = None) -> None:
     warm_s, warm_src = controller_settings(a.warm_iters)
     import dataclasses
 
-    warm_s = dataclasses.replace(warm_s, backend="xla")   # the "warm" rows: the XLA program
+    # the "warm" rows: the XLA program, XLA's loop too (the controller's loop="auto" runs the loop
+    # kernel on a GPU: that is the "loopk" row)
+    warm_s = dataclasses.replace(warm_s, backend="xla", loop="xla")
     if a.warm_scaling is not None:
         warm_s = dataclasses.replace(warm_s, **(dict(scaling=1, warm_scaling=True) if a.warm_scaling
                                                  else dict(scaling=10, warm_scaling=False))).validate()
@@ -332,7 +343,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
         raise UsageError(f"the QP bench needs mujoco and osqp ({e}); install them (pip install mujoco osqp)") from None
     t0 = time.perf_counter()
     pool, pool_desc = make_pool(a.source, a.pool, a.seed, accel_box=a.accel_box, closed_chain=a.closed_chain,
-                                normal_rows=a.normal_rows)
+                                normal_rows=a.normal_rows, single_stance=a.single_stance)
     prev = perturb(pool, a.perturb, a.seed + 1)
     t_gen = time.perf_counter() - t0
     n, m = pool.q.shape[1], pool.l.shape[1]

@@ -137,6 +137,13 @@ class TSIDConfig:
     # disturbance) ADMM's duals grow without bound, and carrying them on kept every later
     # millisecond's QP at residuals ~1e20 (seen on hills), i.e. garbage torques until the fall.
     warm_reset_res: float = 10.0
+    # True: the QP carries only the stance foot's contact forces (and its 4 pyramid rows per
+    # point, 6 hard contact rows), instead of both feet's with the swing foot's forced to zero by
+    # equality rows. The same QP solution (the removed variables are fixed at 0 by the removed
+    # rows), with n 42 -> 30 and m 50 -> 34 on the open chain (50 -> 38 and 58 -> 42 closed).
+    # Needs a one-hot `stance` (exactly one stance foot): the env's gait has no double support
+    # (the paper's, III-D), but standing with both feet down (stance (1, 1)) needs False.
+    single_stance: bool = False
 
     def __post_init__(self):
         from mjx_loco.common import UsageError
@@ -203,14 +210,24 @@ class TSIDModel:
 
     @property
     def n_x(self) -> int:
+        """QP variables of the both-feet form (TSIDConfig.single_stance False); see n_vars."""
         return self.nv + 3 * self.n_points + self.n_lambda
 
+    def force_points(self, cfg: "TSIDConfig") -> int:
+        """Contact points whose forces are QP variables: both feet's, or the stance foot's."""
+        return len(self.info.contact_sites[0]) if cfg.single_stance else self.n_points
+
+    def n_vars(self, cfg: "TSIDConfig") -> int:
+        """QP variables n under cfg: [qdd, forces of force_points(cfg), loop forces]."""
+        return self.nv + 3 * self.force_points(cfg) + self.n_lambda
+
     def rows(self, cfg: "TSIDConfig") -> int:
-        """QP rows m under cfg (the 12 stance-contact rows only with contact_mode='hard')."""
+        """QP rows m under cfg (the stance-contact rows only with contact_mode='hard': 6 per foot
+        carried, 12 for both feet, or 6 with single_stance)."""
         i = self.info
-        hard = 12 if cfg.contact_mode == "hard" else 0
+        hard = (6 if cfg.single_stance else 12) if cfg.contact_mode == "hard" else 0
         per_point = 5 if cfg.normal_rows else 4
-        return len(i.unactuated_dofs) + hard + self.n_lambda + per_point * self.n_points + i.nu
+        return len(i.unactuated_dofs) + hard + self.n_lambda + per_point * self.force_points(cfg) + i.nu
 
 
 def make_tsid_model(m: mujoco.MjModel, info: Optional[RobotInfo] = None) -> TSIDModel:
@@ -458,9 +475,10 @@ class QPAux(NamedTuple):
     tau_bias: jax.Array    # (nu,)
     dyn: jax.Array         # (nv, n): M qdd - Jc^T f - N^T lam as a map of x (physical units)
     h: jax.Array           # (nv,) qfrc_bias - qfrc_passive
-    f_ref: jax.Array       # (P, 3) N
+    f_ref: jax.Array       # (P, 3) N, all contact points (zero on a swing foot)
     a_task: jax.Array      # (n_task,) desired task accelerations A_i
     kin: Kin
+    stance: jax.Array      # (2,) the stance mask the QP was built for (unpack's scatter, single_stance)
 
 
 def _quat_mul(u, v):
@@ -494,14 +512,23 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
              stance: jax.Array) -> tuple[QPData, QPAux]:
     """Assemble the TSID QP from MJX data of the current state (after fwd_position/fwd_velocity).
 
-    stance: (2,) float in {0, 1}, (left, right). Shapes: see TSIDModel.n_x / n_rows.
+    stance: (2,) float in {0, 1}, (left, right); one-hot with cfg.single_stance. Shapes: see
+    TSIDModel.n_vars / rows.
     """
     info = tm.info
-    nv, P_pts, nl = tm.nv, tm.n_points, tm.n_lambda
+    nv, P_pts, nl = tm.nv, tm.force_points(cfg), tm.n_lambda
     nf = 3 * P_pts
     n = nv + nf + nl
     sf = cfg.force_scale
     stance = jnp.asarray(stance, jnp.float32)
+    single = cfg.single_stance
+    if single and len(info.contact_sites[0]) != len(info.contact_sites[1]):
+        raise ValueError(f"TSIDConfig.single_stance needs as many contact points on each foot, got "
+                         f"{len(info.contact_sites[0])} and {len(info.contact_sites[1])}")
+
+    def on_stance(a):
+        """The stance foot's entry of a per-foot array (2, ...) (exact for a one-hot stance)."""
+        return stance[0] * a[0] + stance[1] * a[1]
     kin = kinematics(tm, d)
     M = mass_matrix(mx, d)
     h = d.qfrc_bias - d.qfrc_passive
@@ -537,13 +564,24 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     P_qq = _mm(JtW, J_task) + cfg.w_qdd_reg * jnp.eye(nv)
     q_q = -_mm(JtW, b_task)
 
+    # ---- the contact points with force variables: both feet's, or the stance foot's ----
+    ppf = len(info.contact_sites[0])
+    if single:
+        pt_stance = jnp.ones(P_pts)
+        pt_pos = on_stance(kin.point_pos.reshape(2, ppf, 3))
+        J_pts = on_stance(kin.J_point.reshape(2, ppf, 3, nv))
+        R = jnp.broadcast_to(on_stance(kin.foot_rot), (P_pts, 3, 3))
+    else:
+        pt_stance = jnp.repeat(stance, ppf)                                           # (P,)
+        pt_pos, J_pts = kin.point_pos, kin.J_point
+        R = jnp.repeat(kin.foot_rot, ppf, axis=0)                                     # (P, 3, 3)
+
     # ---- force reference from centroidal dynamics (Wensing 2016 style, see module doc) ----
-    pt_stance = jnp.repeat(stance, len(info.contact_sites[0]))                     # (P,)
     g = jnp.array(info.gravity)
     F = info.mass * (a_base_lin - g)
     F = F.at[2].set(jnp.maximum(F[2], 0.0))
     W = jnp.concatenate([F, jnp.zeros(3)])
-    r = kin.point_pos - kin.com
+    r = pt_pos - kin.com
     skew = jax.vmap(lambda v: jnp.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]]))(r)
     G = jnp.concatenate([jnp.tile(jnp.eye(3), (1, P_pts)), jnp.concatenate(list(skew), axis=1)], axis=0)
     G = G * jnp.repeat(pt_stance, 3)[None, :]
@@ -557,7 +595,7 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     q = jnp.concatenate([q_q, -cfg.r_force * sf * f_ref.reshape(-1), jnp.zeros(nl)])
 
     # ---- constraints ----
-    Jc = kin.J_point.reshape(nf, nv)
+    Jc = J_pts.reshape(nf, nv)
     # (nv, n): tau-like map M qdd - Jc^T f - N^T lam in physical units (N, Nm) ...
     dyn = jnp.concatenate([M, -sf * Jc.T, -sf * kin.N_rows.T], axis=1)
     # ... and its rows in the QP in units of force_scale (see TSIDConfig.force_scale)
@@ -568,11 +606,15 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     # unactuated dynamics rows: (M qdd + h - Jc^T f - N^T lam)_u = 0
     rows_A.append(dyn_s[ua]); rows_l.append(-h_s[ua]); rows_u.append(-h_s[ua])
     # stance foot: J_foot qdd + Jdot_foot qd = -kd_contact v_foot (zero rows on a swing foot)
-    Jf = jnp.concatenate([kin.J_foot[0], kin.J_foot[1]]) * jnp.repeat(stance, 6)[:, None]
-    bf = (-jnp.concatenate([kin.dJ_foot[0], kin.dJ_foot[1]])
-          - cfg.kd_contact * jnp.concatenate([kin.foot_vel[0], kin.foot_vel[1]])) * jnp.repeat(stance, 6)
+    if single:
+        Jf = on_stance(kin.J_foot)
+        bf = on_stance(-kin.dJ_foot - cfg.kd_contact * kin.foot_vel)
+    else:
+        Jf = jnp.concatenate([kin.J_foot[0], kin.J_foot[1]]) * jnp.repeat(stance, 6)[:, None]
+        bf = (-jnp.concatenate([kin.dJ_foot[0], kin.dJ_foot[1]])
+              - cfg.kd_contact * jnp.concatenate([kin.foot_vel[0], kin.foot_vel[1]])) * jnp.repeat(stance, 6)
     if cfg.contact_mode == "hard":
-        rows_A.append(jnp.concatenate([Jf, jnp.zeros((12, nf + nl))], axis=1)); rows_l.append(bf); rows_u.append(bf)
+        rows_A.append(jnp.concatenate([Jf, jnp.zeros((Jf.shape[0], nf + nl))], axis=1)); rows_l.append(bf); rows_u.append(bf)
     else:   # w_c ||Jf qdd - bf||^2 in the cost (zero rows of a swing foot add nothing)
         P = P.at[:nv, :nv].add(cfg.w_contact * _mm(Jf.T, Jf))
         q = q.at[:nv].add(-cfg.w_contact * _mm(Jf.T, bf))
@@ -581,7 +623,6 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
         bl = -kin.dN - cfg.kp_loop * kin.loop_err - cfg.kd_loop * _mm(kin.N_rows, qd)
         rows_A.append(jnp.concatenate([kin.N_rows, jnp.zeros((nl, nf + nl))], axis=1)); rows_l.append(bl); rows_u.append(bl)
     # friction pyramid in the foot frame (x_f in scaled units): (+-t - mu n) . f <= 0
-    R = jnp.repeat(kin.foot_rot, len(info.contact_sites[0]), axis=0)               # (P, 3, 3)
     tx, ty, nz = R[:, :, 0], R[:, :, 1], R[:, :, 2]
     mu = cfg.mu
     fr = jnp.stack([tx - mu * nz, -tx - mu * nz, ty - mu * nz, -ty - mu * nz], axis=1)   # (P, 4, 3)
@@ -605,7 +646,10 @@ def build_qp(tm: TSIDModel, cfg: TSIDConfig, mx: mjx.Model, d: mjx.Data, refs: T
     A = jnp.concatenate(rows_A)
     l = jnp.concatenate(rows_l)
     u = jnp.concatenate(rows_u)
-    aux = QPAux(tau_map=dyn[act], tau_bias=h[act], dyn=dyn, h=h, f_ref=f_ref, a_task=a_task, kin=kin)
+    if single:   # report all points, as the both-feet form does (zero on the swing foot)
+        f_ref = _both_feet(f_ref, stance)
+    aux = QPAux(tau_map=dyn[act], tau_bias=h[act], dyn=dyn, h=h, f_ref=f_ref, a_task=a_task, kin=kin,
+                stance=stance)
     return QPData(P, q, A, l, u), aux
 
 
@@ -624,14 +668,27 @@ class TSIDOutput:
     dyn_res: jax.Array    # () max |floating-base / passive dynamics residual| of x, N or Nm
 
 
+def _both_feet(f, stance):
+    """Forces (P/2, 3) of the stance foot's points -> (P, 3) of both feet's (zero on the swing one)."""
+    return (stance[:, None, None] * f[None]).reshape(-1, 3)
+
+
 def unpack(tm: TSIDModel, cfg: TSIDConfig, x: jax.Array, aux: Optional[QPAux] = None):
-    """(qdd, f (P, 3), lam). lam: the QP's loop forces (n_lambda,), or, with `aux`, the world-frame
-    connect forces (3 n_connect,) such that N^T lam (N = MuJoCo's 3 connect rows) is their torque."""
-    nv, nf = tm.nv, 3 * tm.n_points
+    """(qdd, f (P, 3), lam): f for all contact points (with cfg.single_stance, the swing foot's are
+    zero; `aux` is then needed for the stance). lam: the QP's loop forces (n_lambda,), or, with
+    `aux`, the world-frame connect forces (3 n_connect,) such that N^T lam (N = MuJoCo's 3 connect
+    rows) is their torque."""
+    P = tm.force_points(cfg)
+    nv, nf = tm.nv, 3 * P
     lam = cfg.force_scale * x[nv + nf:]
     if aux is not None and tm.n_lambda:
         lam = _mm(aux.kin.lam_map, lam)
-    return x[:nv], cfg.force_scale * x[nv:nv + nf].reshape(tm.n_points, 3), lam
+    f = cfg.force_scale * x[nv:nv + nf].reshape(P, 3)
+    if cfg.single_stance:
+        if aux is None:
+            raise ValueError("unpack with TSIDConfig.single_stance needs aux (the stance)")
+        f = _both_feet(f, aux.stance)
+    return x[:nv], f, lam
 
 
 def torques(aux: QPAux, x: jax.Array) -> jax.Array:
@@ -672,9 +729,16 @@ def controller_qp_settings(iters: int = 50, **kw):
       after each touchdown, when P jumps, and more solves fail OSQP's eps test on the dual
       residual: 4.5 % of ms with it alone, 11 % with the blocked inverse too, against 1.1 % with
       the blocked inverse and 10 steps.
-    - `triangular="auto"`: the blocked triangular inverse on a GPU (QPSettings.triangular).
+    - `triangular="auto"`: on a GPU, L⁻¹ by the blocked Cholesky fused with the blocked inverse
+      (QPSettings.triangular="blocked_chol", session 9; session 8 had the blocked inverse).
     Together: the open-chain env at 4096 went from 0.447 to 0.505 of bare physics, the QP from 101
-    to 76 ms per policy step. `backend="pallas"` (the fused kernel) takes no start scaling, so
+    to 76 ms per policy step (session 8, both-feet QP).
+    - `loop="auto"` (session 9): on a GPU the 50 iterations run as one Pallas kernel per QP
+      (QPSettings.loop, qp/fused.py loop_call), 174.7 against 340 ns per QP on an H100.
+    With TSIDConfig.single_stance (the env's default since session 9), on an H100 at 4096 envs:
+    open chain 0.637 of bare physics with XLA's loop and the blocked inverse, 0.669-0.671 with the
+    loop kernel and blocked_chol; closed chain 0.719 with them; 1024 flat closed-chain envs walk
+    99.8 % at 0.526 m/s with a mean residual of 3.1e-4 (BENCHMARKS.md, docs/RESULTS.md). `backend="pallas"` (the fused kernel) takes no start scaling, so
     QPSettings.with_backend restores 10 steps for it. The tick solve (first ms after each policy
     tick, EnvConfig.qp_tick) keeps OSQP's 10 steps from the identity: tick_qp_settings."""
     from mjx_loco.qp import QPSettings
@@ -682,6 +746,7 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("scaling", 1)
     kw.setdefault("warm_scaling", True)
     kw.setdefault("triangular", "auto")
+    kw.setdefault("loop", "auto")
     return QPSettings.warm(iters, **kw)
 
 

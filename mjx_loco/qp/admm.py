@@ -83,7 +83,7 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 
 # QPSettings.backend values: XLA ops, the fused Pallas kernel (qp/fused.py), or pallas on a GPU when allowed
 BACKENDS = ("xla", "pallas", "auto")
-TRIANGULAR = ("trsm", "blocked", "auto")   # QPSettings.triangular
+TRIANGULAR = ("trsm", "blocked", "blocked_chol", "auto")   # QPSettings.triangular
 LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
 
 @dataclasses.dataclass(frozen=True)
@@ -137,11 +137,15 @@ class QPSettings:
     # How _factor gets L⁻¹ and L⁻¹Aᵀ from L = chol(K): "trsm" (one batched triangular solve for
     # [Aᵀ, I], jax.scipy.linalg.solve_triangular) or "blocked" (L⁻¹ by recursive 2×2 blocking with
     # batched matmuls, `tri_inv_blocked`, then L⁻¹Aᵀ as one matmul). Same algebra; the same cold
-    # accuracy in the tests. "auto": blocked on a GPU, trsm elsewhere. Why: on an H100 (session 8,
+    # accuracy in the tests. "auto": blocked_chol (below) on a GPU, trsm elsewhere. Why: on an H100 (session 8,
     # experiments/setup_breakdown.py, 16384 closed-chain QPs) the two products took 116 ns per QP
     # blocked against 240 trsm, and the warm 50-iteration solve 814 against 931 ns; on the CPU
     # blocked was slower (43 against 33 ms as a stage, session 7) and costs ~3 s more compile per
-    # solve program (BENCHMARKS.md). The default stays trsm so that the cold default is one program
+    # solve program (BENCHMARKS.md). "blocked_chol": L⁻¹ straight from K by a recursive blocked
+    # Cholesky fused with the same recursion (`chol_inv_blocked`), so no library Cholesky (104 ns
+    # per QP of the 814 above) runs at all. Session 9, H100, same probe: 119.5 ns for the stage
+    # against 99.1 + 92.4 for the Cholesky and the blocked inverse, the controller's warm solve 618
+    # against 667 ns (with the loop kernel 410 against 488); auto picks it since. The default stays trsm so that the cold default is one program
     # everywhere; the controller's settings use "auto" (control.tsid.controller_qp_settings).
     triangular: str = "trsm"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
@@ -159,7 +163,10 @@ class QPSettings:
     # L⁻¹ on chip for all iterations: qp/fused.py loop_call; float32, and no ρ update inside the
     # iteration budget, i.e. the warm setting; interpreted off the GPU). "auto": pallas on a GPU
     # when allowed, else xla. The setup (scaling, factorisation) stays XLA's either way, so it
-    # works with warm_scaling. Experimental: not yet run on a GPU, hence not the default.
+    # works with warm_scaling. On an H100 (session 9, experiments/setup_breakdown.py, 16384 QPs of
+    # n 50 / m 58) the 50 iterations took 174.7 ns per QP against 340 for XLA's loop; the
+    # controller uses "auto" (control.tsid.controller_qp_settings). The solver's default stays
+    # "xla" (the cold default's ρ updates need it).
     loop: str = "xla"
     # Triton warps per program of the fused kernels (speed only). 16: on an H100, 16384 random
     # n 42 / m 58 QPs at 50 iterations ran at 0.31M, 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32
@@ -399,6 +406,50 @@ def tri_inv_blocked(L, leaf: int = 8):
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
 
+def _leaf_chol(K):
+    """Cholesky factor of a batch of small SPD matrices K (B, k, k), unrolled column by column
+    (k <= a few: the leaves of chol_inv_blocked). A non-positive pivot gives NaN, as
+    jnp.linalg.cholesky does on the GPU, so the caller's finiteness check flags it."""
+    k = K.shape[-1]
+    cols = [[None] * k for _ in range(k)]          # cols[i][j] = L[..., i, j], j <= i
+    for j in range(k):
+        d = K[..., j, j]
+        for p in range(j):
+            d = d - cols[j][p] * cols[j][p]
+        ljj = jnp.sqrt(d)
+        cols[j][j] = ljj
+        for i in range(j + 1, k):
+            a = K[..., i, j]
+            for p in range(j):
+                a = a - cols[i][p] * cols[j][p]
+            cols[i][j] = a / ljj
+    zero = jnp.zeros_like(K[..., 0, 0])
+    return jnp.stack([jnp.stack([cols[i][j] if j <= i else zero for j in range(k)], axis=-1)
+                      for i in range(k)], axis=-2)
+
+
+def chol_inv_blocked(K, leaf: int = 8):
+    """L⁻¹ for L = chol(K), K (B, k, k) SPD, without forming L by a library Cholesky: the
+    right-looking blocked Cholesky of LAPACK's potrf, [[K11, ·], [K21, K22]] →
+    L11 = chol(K11), L21 = K21 L11⁻ᵀ, L22 = chol(K22 − L21 L21ᵀ), run together with
+    tri_inv_blocked's recursion X21 = −X22 L21 X11, so each level needs only X11 = L11⁻¹ (never
+    L11): L21 = K21 X11ᵀ. Leaves of at most `leaf` rows: unrolled Cholesky, then unrolled forward
+    substitution. Everything above the leaves is batched matmuls at HIGHEST precision. Same
+    algebra as jnp.linalg.cholesky + tri_inv_blocked (QPSettings.triangular="blocked_chol"); a
+    non-SPD K gives non-finite entries (the caller's check)."""
+    k = K.shape[-1]
+    if k <= leaf:
+        return tri_inv_blocked(_leaf_chol(K), leaf)
+    h = k // 2
+    X11 = chol_inv_blocked(K[..., :h, :h], leaf)
+    L21 = jnp.einsum("...ij,...kj->...ik", K[..., h:, :h], X11, precision=HIGHEST)
+    Sch = K[..., h:, h:] - jnp.einsum("...ij,...kj->...ik", L21, L21, precision=HIGHEST)
+    X22 = chol_inv_blocked(Sch, leaf)
+    X21 = -jnp.einsum("...ij,...jk,...kl->...il", X22, L21, X11, precision=HIGHEST)
+    top = jnp.concatenate([X11, jnp.zeros(K.shape[:-2] + (h, k - h), K.dtype)], axis=-1)
+    return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
+
+
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
@@ -419,19 +470,28 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     sig = jnp.maximum(sigma, kmax / max_cond)
     sig = jnp.where(jnp.isfinite(sig), sig, sigma)
     K = K0 + sig[:, None, None] * eye
-    L = jnp.linalg.cholesky(K)
-    bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
     # Replace a failed factor by the Cholesky factor of diag(K) (regularised): keeps the
     # iteration finite; the QP is flagged.
     dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sig[:, None]))
     dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
-    L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
-    # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
-    # on the GPU than batched trsm of vectors, and each trsm costs ~1 s of CPU compile time).
     m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
-        triangular = "blocked" if on_gpu() else "trsm"
+        triangular = "blocked_chol" if on_gpu() else "trsm"
+    if triangular == "blocked_chol":
+        # L⁻¹ straight from K (chol_inv_blocked): no library Cholesky, no L
+        Linv = chol_inv_blocked(K)
+        bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
+        Linv = jnp.where(bad[:, None, None], eye / dK[:, None, :], Linv)
+        Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
+        b = _mv(Linv, q - sig[:, None] * xc)
+        S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
+        return _Factor(S=S, cvec=-_mtv(Bt, b), Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad)
+    L = jnp.linalg.cholesky(K)
+    bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
+    L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
+    # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
+    # on the GPU than batched trsm of vectors, and each trsm costs ~1 s of CPU compile time).
     if triangular == "blocked":
         Linv = tri_inv_blocked(L)
         Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)

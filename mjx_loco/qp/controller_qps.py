@@ -61,7 +61,7 @@ class _Ctx:
     @property
     def shape(self) -> tuple[int, int]:
         """(n, m) of the controller's QP."""
-        return self.tm.n_x, self.tm.rows(self.cfg)
+        return self.tm.n_vars(self.cfg), self.tm.rows(self.cfg)
 
 
 @functools.lru_cache(maxsize=4)
@@ -141,6 +141,9 @@ def controller_batch(n_qps: int, seed: int = 0, closed_chain: bool = False,
         raise UsageError(f"n_qps {n_qps}: must be > 0")
     n_qps = int(n_qps)
     names = _mix(stance_mix)
+    if cfg is not None and cfg.single_stance and not set(names) <= {"single_left", "single_right"}:
+        raise UsageError(f"TSIDConfig.single_stance needs one stance foot per QP; stance_mix {names!r} has "
+                         f"{sorted(set(names) - {'single_left', 'single_right'})} (use ('single_left', 'single_right'))")
     ctx = context(bool(closed_chain), cfg)
     m, info = ctx.m, ctx.info
     rng = np.random.default_rng(seed)
@@ -160,5 +163,5 @@ def controller_batch(n_qps: int, seed: int = 0, closed_chain: bool = False,
 
 
 def controller_shape(closed_chain: bool = False, cfg=None) -> tuple[int, int]:
-    """(n, m) of the controller's QP (TSIDModel.n_x, TSIDModel.rows(cfg))."""
+    """(n, m) of the controller's QP (TSIDModel.n_vars(cfg), TSIDModel.rows(cfg))."""
     return context(bool(closed_chain), cfg).shape
