@@ -562,6 +562,8 @@ def _derive(res: dict, B0: int, breakdown_envs, closed: bool) -> None:
         if f"bare_closed@{B0}" in v and f"bare@{B0}" in v:
             out["bare_closed_over_open"] = (v[f"bare_closed@{B0}"]["policy_steps_per_s"]
                                             / v[f"bare@{B0}"]["policy_steps_per_s"])
+            # the target on the closed-chain model itself: controlled over its own bare physics
+            out["ratio_full_over_bare_closed"] = fc / v[f"bare_closed@{B0}"]["policy_steps_per_s"]
         res["closed_chain"] = out
 
 
@@ -607,7 +609,9 @@ def format_table(res: dict) -> str:
     if cc:
         L += ["", f"closed chain at {cc['envs']} envs: full {cc['full_closed_over_open']:.3f} x open"
               + (f", bare {cc['bare_closed_over_open']:.3f} x open" if "bare_closed_over_open" in cc else "")
-              + f"; closed costs {100 * cc['closed_cost']:.0f}% -> default {cc['default']}"]
+              + f"; closed costs {100 * cc['closed_cost']:.0f}% -> default {cc['default']}"
+              + (f"; closed controlled / closed bare {cc['ratio_full_over_bare_closed']:.3f} (target >= 0.7)"
+                 if "ratio_full_over_bare_closed" in cc else "")]
     if res.get("qp_residuals"):
         L += ["", "closed-loop QP residuals (warm-started, per policy step over the timed steps; QP units):", "",
               "| run | prim_res mean: median / p99 / max | prim_res_max: median / p99 / max | frac <= 1e-3 "
