@@ -392,6 +392,15 @@ def test_tri_inv_blocked_is_the_inverse():
     # not positive definite: non-finite (the solver's failure flag), never a silent wrong factor
     Kbad = jnp.asarray(np.diag([1.0, 2.0, -1.0] + [1.0] * 9)[None], jnp.float32)
     assert not np.isfinite(np.asarray(chol_inv_blocked(Kbad))).all()
+    # ... and admm._factor flags that QP alone, as with the library Cholesky, with finite products
+    from mjx_loco.qp import admm
+    P = np.stack([np.eye(12), np.diag([1.0, 2.0, -50.0] + [1.0] * 9)]).astype(np.float32)
+    A = np.tile(np.eye(12)[:5], (2, 1, 1)).astype(np.float32)
+    args = (jnp.asarray(P), jnp.ones((2, 12)), jnp.zeros((2, 12)), jnp.asarray(A), jnp.full((2, 5), 0.1), 1e-6, 1e6)
+    for tri in ("trsm", "blocked_chol"):
+        F = admm._factor(*args, triangular=tri)
+        assert np.asarray(F.bad).tolist() == [False, True], tri
+        assert all(np.isfinite(np.asarray(a)).all() for a in (F.S, F.Linv, F.Bt, F.b, F.cvec)), tri
 
 
 @pytest.mark.parametrize("triangular", ["blocked", "blocked_chol"])

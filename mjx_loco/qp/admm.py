@@ -478,24 +478,22 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
         triangular = "blocked_chol" if on_gpu() else "trsm"
+    # Later solves with L become matvecs with L^-1 (cheaper on the GPU than batched trsm of
+    # vectors, and each trsm costs ~1 s of CPU compile time).
     if triangular == "blocked_chol":
         # L⁻¹ straight from K (chol_inv_blocked): no library Cholesky, no L
         Linv = chol_inv_blocked(K)
         bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
         Linv = jnp.where(bad[:, None, None], eye / dK[:, None, :], Linv)
-        Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
-        b = _mv(Linv, q - sig[:, None] * xc)
-        S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
-        return _Factor(S=S, cvec=-_mtv(Bt, b), Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad)
-    L = jnp.linalg.cholesky(K)
-    bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
-    L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
-    # One triangular solve for [A^T, I]: later solves with L become matvecs with L^-1 (cheaper
-    # on the GPU than batched trsm of vectors, and each trsm costs ~1 s of CPU compile time).
-    if triangular == "blocked":
-        Linv = tri_inv_blocked(L)
-        Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
     else:
+        L = jnp.linalg.cholesky(K)
+        bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
+        L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
+    if triangular in ("blocked", "blocked_chol"):
+        if triangular == "blocked":
+            Linv = tri_inv_blocked(L)
+        Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
+    else:   # one triangular solve for [A^T, I]
         rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
         W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
         Bt, Linv = W[..., :m], W[..., m:]
