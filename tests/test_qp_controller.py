@@ -19,7 +19,7 @@ def batch():
 
 def _check_shapes_and_stances(b, cfg):
     tm = context().tm
-    n, m = tm.n_x, tm.rows(cfg)
+    n, m = tm.n_vars(cfg), tm.rows(cfg)
     per_point = 5 if cfg.normal_rows else 4
     assert (n, m) == (42, (70 if cfg.contact_mode == "hard" else 58) - (0 if cfg.normal_rows else 8))
     assert m == 6 + (12 if cfg.contact_mode == "hard" else 0) + per_point * tm.n_points + tm.info.nu
@@ -101,7 +101,7 @@ def test_single_stance_form_is_the_same_qp(closed):
     mix = ("single_left", "single_right")
     both, single = TSIDConfig(), TSIDConfig(single_stance=True)
     tm = context(closed).tm
-    assert (tm.n_vars(single), tm.rows(single)) == (tm.n_x - 12, tm.rows(both) - 16)
+    assert (tm.n_vars(single), tm.rows(single)) == (tm.n_vars(both) - 12, tm.rows(both) - 16)
     assert tm.rows(TSIDConfig(single_stance=True, contact_mode="hard")) == tm.rows(TSIDConfig(contact_mode="hard")) - 22
     b0 = controller_batch(8, seed=3, closed_chain=closed, stance_mix=mix, cfg=both)
     b1 = controller_batch(8, seed=3, closed_chain=closed, stance_mix=mix, cfg=single)

@@ -164,7 +164,7 @@ def test_qp_solution_satisfies_mujoco_inverse_dynamics(setup, stance_name):
     for seed in (1, 2):
         d, refs = S.random_state(seed)
         qp, aux, _ = S.build(mjx.put_data(S.m, d), refs, jnp.array(stance))
-        n, mrows = S.tm.n_x, S.tm.rows(CFG)
+        n, mrows = S.tm.n_vars(CFG), S.tm.rows(CFG)
         assert qp.P.shape == (n, n) and qp.A.shape == (mrows, n)
         x = _osqp(qp)
         _check_against_c(S, d, qp, aux, x, stance, tol_dyn=2e-3, tol_acc=1e-4, tol_ineq=1e-3)
@@ -324,7 +324,7 @@ def test_normal_rows_off_is_the_qp_without_f_max(setup):
         d, refs = S.random_state(seed)
         dx = mjx.put_data(S.m, d)
         (q_on, _), (q_off, a_off) = b_on(dx, refs, jnp.array(stance)), b_off(dx, refs, jnp.array(stance))
-        assert q_off.A.shape == (S.tm.rows(off), S.tm.n_x)
+        assert q_off.A.shape == (S.tm.rows(off), S.tm.n_vars(off))
         x_on, x_off = _osqp(q_on), _osqp(q_off)
         c_on, c_off = cost(q_on, x_on), cost(q_off, x_off)
         assert c_off <= c_on + 1e-6 * abs(c_on)            # a relaxation
@@ -368,7 +368,7 @@ def test_soft_contact_mode(setup):
         d, refs = S.random_state(seed)
         qh, auxh, _ = S.build(mjx.put_data(S.m, d), refs, jnp.array(stance))
         qs, auxs = build_soft(mjx.put_data(S.m, d), refs, jnp.array(stance))
-        assert qs.A.shape == (S.tm.rows(soft), S.tm.n_x)
+        assert qs.A.shape == (S.tm.rows(soft), S.tm.n_vars(soft))
         xh, xs = _osqp(qh), _osqp(qs)
         th = np.asarray(T.torques(auxh, jnp.asarray(xh, jnp.float32)))
         ts = np.asarray(T.torques(auxs, jnp.asarray(xs, jnp.float32)))

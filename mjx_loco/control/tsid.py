@@ -208,11 +208,6 @@ class TSIDModel:
         """Loop-closure rows = loop forces: 2 per planar connect, 3 per spatial one."""
         return sum(3 if lp is None else 2 for lp in self.loop_planes) if self.loop_planes else 3 * self.info.n_connect
 
-    @property
-    def n_x(self) -> int:
-        """QP variables of the both-feet form (TSIDConfig.single_stance False); see n_vars."""
-        return self.nv + 3 * self.n_points + self.n_lambda
-
     def force_points(self, cfg: "TSIDConfig") -> int:
         """Contact points whose forces are QP variables: both feet's, or the stance foot's."""
         return len(self.info.contact_sites[0]) if cfg.single_stance else self.n_points
