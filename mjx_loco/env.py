@@ -183,11 +183,13 @@ class EnvConfig:
     def with_qp(self, iters: Optional[int] = None, backend: Optional[str] = None,
                 tick_iters: Optional[int] = None, ruiz: Optional[int] = None,
                 warm_scaling: Optional[bool] = None, triangular: Optional[str] = None,
-                loop: Optional[str] = None) -> "EnvConfig":
+                loop: Optional[str] = None, warps: Optional[int] = None,
+                matvec: Optional[str] = None) -> "EnvConfig":
         """A copy with the per-ms solve's settings changed; the tick solve (`qp_tick`) follows
         `qp` in everything but its iteration count and equilibration (tsid.tick_qp_settings).
         tick_iters = 0 drops the separate tick solve (that ms then uses `qp`). ruiz / warm_scaling /
-        triangular / loop set QPSettings.scaling / .warm_scaling / .triangular / .loop. One-line
+        triangular / loop / warps / matvec set QPSettings.scaling / .warm_scaling / .triangular /
+        .loop / .pallas_warps (Triton warps per program of the QP kernels) / .matvec. One-line
         UsageError on bad values."""
         check(iters is None or (isinstance(iters, int) and iters >= 0), f"qp iters {iters!r} must be an int >= 0")
         check(tick_iters is None or (isinstance(tick_iters, int) and tick_iters >= 0),
@@ -198,7 +200,9 @@ class EnvConfig:
               f"qp warm scaling is XLA-only; got backend {backend!r} (the fused kernel equilibrates from the identity)")
         qp = self.qp
         sc = {k: v for k, v in (("iters", iters), ("scaling", ruiz), ("warm_scaling", warm_scaling),
-                                ("triangular", triangular), ("loop", loop)) if v is not None}
+                                ("triangular", triangular), ("loop", loop), ("pallas_warps", warps),
+                                ("matvec", matvec))
+              if v is not None}
         if sc:
             qp = dataclasses.replace(qp, **sc).validate()
         if backend is not None:
@@ -861,6 +865,10 @@ def add_qp_cli(p) -> None:
                         "solution, n 42 -> 30 and m 50 -> 34 on the open chain)")
     p.add_argument("--qp-loop", default=None, choices=("xla", "pallas", "auto"),
                    help="the ADMM iterations as XLA ops or one Pallas kernel per QP (QPSettings.loop; controller default auto = the kernel on a GPU)")
+    p.add_argument("--qp-warps", type=int, default=None,
+                   help="Triton warps per program of the QP kernels (QPSettings.pallas_warps: 1, 2, 4, 8, 16 or 32)")
+    p.add_argument("--qp-matvec", default=None, choices=("einsum", "reduce", "symmetric"),
+                   help="QPSettings.matvec (speed only; symmetric: the loop kernel's paired S w / Sᵀ w form)")
 
 
 def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
@@ -869,7 +877,8 @@ def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
           f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
     cfg = cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
                       ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
-                      loop=args.qp_loop)
+                      loop=args.qp_loop, warps=getattr(args, "qp_warps", None),
+                      matvec=getattr(args, "qp_matvec", None))
     if args.single_stance is not None:
         cfg = cfg.with_tsid(single_stance=args.single_stance)
     return cfg

@@ -50,7 +50,8 @@ def test_bench_quick_writes_json(quick_bench):
         assert r["physics_steps_per_s"] == pytest.approx(30 * r["policy_steps_per_s"])
     assert row["ratio_full_over_bare"] == pytest.approx(row["full"]["policy_steps_per_s"]
                                                          / row["bare"]["policy_steps_per_s"])
-    for k in ("reset_open", "bare@2", "full@2"):
+    assert res["config"]["chain"] == "closed"   # the env's default model (EnvConfig.closed_chain)
+    for k in ("reset_primary", "bare@2", "full@2"):
         assert res["compile"][k]["compile_s"] > 0
     # closed-loop QP residuals of the controlled env, as measured in the run
     qp = res["qp_residuals"]["full@2"]
@@ -59,7 +60,8 @@ def test_bench_quick_writes_json(quick_bench):
     # the floor from the model's sizes: the controller adds work on top of the physics
     fl = res["floor"]
     c_bare, c_full = fl["counts"]["bare"], fl["counts"]["full"]
-    assert c_bare["nv"] == 18 and c_full["qp_n"] > c_full["nv"] and c_full["qp_m"] > 0
+    assert c_bare["nv"] == 22 and c_full["n_eq_connect"] == 2   # closed chain: 2 rods, 2 connects
+    assert c_full["qp_n"] > c_full["nv"] and c_full["qp_m"] > 0
     assert c_full["flops_per_env_policy_step"] > c_bare["flops_per_env_policy_step"] > 0
     assert fl["ceilings"]["copy_bytes_per_s"] > 0 and fl["ceilings"]["matmul_f32_highest_flops_per_s"] > 0
     assert fl["table"]["full"]["max_policy_steps_per_s"] > 0

@@ -197,14 +197,17 @@ def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
 
 # --- QPSettings.loop="pallas": XLA's setup, the iterations as one kernel per QP ---------------
 
-@pytest.mark.parametrize("n,m,kw", [(20, 30, {}), (33, 70, {"triangular": "blocked"})])
+@pytest.mark.parametrize("n,m,kw", [(20, 30, {}), (33, 70, {"triangular": "blocked"}),
+                                    (20, 30, {"matvec": "symmetric", "prox_every": 7})])
 def test_loop_kernel_matches_xla_loop(n, m, kw):
     """Same setup program, same iteration: the loop kernel's iterates equal XLA's up to float32
     summation order (a dropped proximal refresh, a wrong segment count or a padding leak moves x
-    by far more than 1e-4 after 30 iterations)."""
+    by far more than 1e-4 after 30 iterations). matvec="symmetric" (iterations in S w / Sᵀ w
+    pairs, XLA's loop as einsum) with segments of 7: odd segment lengths take the unpaired step."""
     arrs = _f32(_random_qps(np.random.default_rng(n + 1), 5, n, m))
-    a = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, **kw))
-    b = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, loop="pallas", **kw))
+    kw = {"prox_every": 10} | kw
+    a = solve(*arrs, QPSettings.warm(ITERS, **kw))
+    b = solve(*arrs, QPSettings.warm(ITERS, loop="pallas", **kw))
     scale = np.maximum(1.0, np.abs(np.asarray(a.x)).max(-1))
     assert (np.abs(np.asarray(b.x) - np.asarray(a.x)).max(-1) / scale).max() < 1e-4
     np.testing.assert_allclose(np.asarray(b.prim_res), np.asarray(a.prim_res), rtol=1e-3, atol=1e-6)
@@ -249,10 +252,11 @@ def test_loop_kernel_selection_and_errors():
             solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, loop="pallas"))
 
 
-@pytest.mark.parametrize("n,m", [(42, 50), (50, 58)])
-def test_loop_kernel_lowers_to_triton(n, m, monkeypatch):
+@pytest.mark.parametrize("n,m,matvec", [(42, 50, "einsum"), (50, 58, "einsum"), (38, 42, "symmetric")])
+def test_loop_kernel_lowers_to_triton(n, m, matvec, monkeypatch):
     """As test_fused_kernel_lowers_to_triton, for the loop kernel at the open- and closed-chain
-    sizes (no normal rows), under jax.vmap as the env calls the solver."""
+    sizes (no normal rows; the last the closed chain's single-stance QP), under jax.vmap as the
+    env calls the solver."""
     from jax._src.pallas.triton import lowering as triton_lowering
 
     orig = triton_lowering.lower_jaxpr_to_triton_module
@@ -264,7 +268,7 @@ def test_loop_kernel_lowers_to_triton(n, m, monkeypatch):
         return res
 
     monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
-    st = QPSettings.warm(50, loop="pallas")
+    st = QPSettings.warm(50, loop="pallas", matvec=matvec)
 
     def one(S, Bt, Li, qs, b, z, y, rv, ls, us, sig):
         out = fused.loop_call(S[None], Bt[None], Li[None], qs[None], b[None], z[None], y[None], rv[None],

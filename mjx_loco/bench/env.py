@@ -17,7 +17,10 @@ compile time is measured on its own):
   full         the env as trained: + 20x40 height map through a randomly initialised m = 16 CNN-VAE
                encoder (policy A's latent: the same cost as a trained one). Actions from the heuristic
                planner, so the robot walks.
-  bare_closed, full_closed: the same on the closed-chain model (ankle rods closed by `connect`).
+  bare_open, full_open (or bare_closed, full_closed): the same on the other robot model, the
+               comparison the issue's 30 % rule needs. `--chain` picks the model of every other
+               variant: the env's default (the closed chain: ankle rods closed by `connect`) unless
+               told otherwise.
 Shares (ms per policy step at --breakdown-envs, by ablation in the same run):
   physics = bare; gait + trajectories + proprio obs/reward = pd_env - bare; TSID assembly =
   assembly - pd_env; QP = qp - assembly; terrain observation = full - qp.
@@ -31,7 +34,7 @@ the device's measured copy bandwidth and float32 matmul rate, and prints that fl
 dense linear algebra is counted (no collision, no launch latency): the floor is a lower bound.
 
 Budget: the variants run in groups, in priority order (bare + full at --breakdown-envs; the other
-sizes; the breakdown; the closed chain). A group's variants compile in parallel (--compile-workers
+sizes; the breakdown; the other chain). A group's variants compile in parallel (--compile-workers
 threads) and are timed only once the whole group is compiled, so no compile competes with a timed
 call; each is timed as one warm-up call and --reps timed calls (median) of --steps policy steps.
 DIR/bench_env.json is rewritten after every measurement; a group that would end after --budget-s
@@ -60,7 +63,8 @@ from mjx_loco.env import EnvConfig, LocoEnv, PDController, add_qp_cli, with_qp_c
 from mjx_loco.planner import HeuristicPlanner
 from mjx_loco.qp import admm
 
-ALL_VARIANTS = ("bare", "pd_env", "assembly", "qp", "full", "bare_closed", "full_closed")
+ALL_VARIANTS = ("bare", "pd_env", "assembly", "qp", "full", "bare_closed", "full_closed", "bare_open", "full_open")
+OTHER = ("_closed", "_open")   # suffixes of the comparison group (the model --chain did not pick)
 BREAKDOWN = ("bare", "pd_env", "assembly", "qp", "full")
 QP_TARGET = 1e-3   # issue 4 section 6: closed-loop QP residuals <= 1e-3
 T_START = time.perf_counter()
@@ -103,8 +107,9 @@ def make_envs(base: EnvConfig, variants: Sequence[str]) -> dict:
         if key not in cache:
             if key == "latent":
                 cache[key] = LocoEnv(dataclasses.replace(base, terrain_obs="latent"), terrain_encoder=enc)
-            elif key == "closed":
-                cache[key] = LocoEnv(dataclasses.replace(base, terrain_obs="latent", closed_chain=True),
+            elif key == "other":
+                cache[key] = LocoEnv(dataclasses.replace(base, terrain_obs="latent",
+                                                         closed_chain=not base.closed_chain),
                                      terrain_encoder=enc)
             elif key == "none":
                 cache[key] = LocoEnv(dataclasses.replace(base, terrain_obs="none"))
@@ -119,9 +124,9 @@ def make_envs(base: EnvConfig, variants: Sequence[str]) -> dict:
         return cache[key]
 
     which = {"bare": "latent", "full": "latent", "qp": "none", "assembly": "noop", "pd_env": "pd",
-             "bare_closed": "closed", "full_closed": "closed"}
-    return {v: get(which[v]) for v in variants} | {"_reset_open": get("latent")} | (
-        {"_reset_closed": get("closed")} if any(v.endswith("_closed") for v in variants) else {})
+             "bare_closed": "other", "full_closed": "other", "bare_open": "other", "full_open": "other"}
+    return {v: get(which[v]) for v in variants} | {"_reset_primary": get("latent")} | (
+        {"_reset_other": get("other")} if any(v.endswith(OTHER) for v in variants) else {})
 
 
 # ---------------------------------------------------------------- state helpers
@@ -232,7 +237,7 @@ def model_counts(env: LocoEnv) -> dict:
                     "qp_tick_iters": None if env.cfg.qp_tick is None else int(env.cfg.qp_tick.iters),
                     "qp_ruiz_iters": int(qp.scaling), "qp_warm_scaling": bool(qp.warm_scaling),
                     "qp_triangular": qp.triangular, "qp_loop": qp.loop,
-                    "qp_backend": qp.backend, "qp_pallas_warps": int(qp.pallas_warps),
+                    "qp_backend": qp.backend, "qp_pallas_warps": int(qp.pallas_warps), "qp_matvec": qp.matvec,
                     "qp_backend_used": "pallas" if admm._use_fused(qp, jnp.float32) else "xla"})
     return out
 
@@ -356,7 +361,7 @@ def _out_avals(lowered):
     return _canon(jax.tree.map(lambda o: jax.ShapeDtypeStruct(o.shape, o.dtype), lowered.out_info))
 
 
-def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, steps: int, reps: int,
+def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, steps: int, reps: int,
               base: EnvConfig, budget_s: float, workers: int, quick: bool, out: Path | None,
               seed: int = 0, variants_bd: Sequence[str] = BREAKDOWN) -> dict:
     deadline = T_START + budget_s
@@ -368,17 +373,19 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, ste
               [Task(v, B) for B in envs if B != B0 for v in ("bare", "full")]]
     if breakdown_envs:
         groups.append([Task(v, B0) for v in variants_bd if v not in ("bare", "full")])
-    if closed:
-        groups.append([Task("bare_closed", B0), Task("full_closed", B0)])
+    sfx = "_open" if base.closed_chain else "_closed"   # the comparison group: the other model
+    if compare:
+        groups.append([Task("bare" + sfx, B0), Task("full" + sfx, B0)])
     groups = [g for g in groups if g]
     tasks = [t for g in groups for t in g]
     variants = sorted({t.variant for t in tasks}, key=ALL_VARIANTS.index)
     log(f"plan: {len(tasks)} timed variants in {len(groups)} groups: "
         + " | ".join(", ".join(f"{t.variant}@{t.envs}" for t in g) for g in groups))
     E = make_envs(base, variants)
-    open_env = E["_reset_open"]
-    Bmax = max(t.envs for t in tasks if not t.variant.endswith("_closed"))
-    res: dict = {"config": {"envs": list(envs), "breakdown_envs": breakdown_envs, "closed_chain": closed,
+    open_env = E["_reset_primary"]
+    Bmax = max(t.envs for t in tasks if not t.variant.endswith(OTHER))
+    res: dict = {"config": {"envs": list(envs), "breakdown_envs": breakdown_envs, "compare_chains": compare,
+                            "chain": "closed" if base.closed_chain else "open",
                             "steps": steps, "reps": reps, "budget_s": budget_s, "compile_workers": workers,
                             "quick": quick, "env": config_to_dict(base)},
                  "versions": _compat.versions(), "sizes": {}, "variants": {}, "compile": {}, "groups": [],
@@ -424,10 +431,10 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, ste
             res["skipped"] += [f"{n} (budget: the last group took {last_group_s:.0f} s)" for n in g_names]
             save()
             continue
-        is_closed = group[0].variant.endswith("_closed")
+        is_closed = group[0].variant.endswith(OTHER)   # the other model's group
         fut_closed_reset = None
         if is_closed:
-            ce = E["_reset_closed"]
+            ce = E["_reset_other"]
 
             def closed_job():
                 t0 = time.perf_counter()
@@ -453,13 +460,13 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, ste
             save()
             r = wait(fut_reset)
             if r is None:
-                res["skipped"] += ["reset_open (budget)"] + [f"{t.variant}@{t.envs} (budget)" for t in tasks]
+                res["skipped"] += ["reset_primary (budget)"] + [f"{t.variant}@{t.envs} (budget)" for t in tasks]
                 save()
                 return res
             comp, co = r
             t0 = time.perf_counter()
             state_open = jax.block_until_ready(comp(jax.random.split(key, Bmax)))
-            res["compile"]["reset_open"] = {"envs": Bmax, "lower_s": lo_reset, "compile_s": co,
+            res["compile"]["reset_primary"] = {"envs": Bmax, "lower_s": lo_reset, "compile_s": co,
                                             "run_s": time.perf_counter() - t0}
             log(f"reset {Bmax} envs: lower {lo_reset:.1f} s, compile {co:.1f} s, run {time.perf_counter() - t0:.1f} s")
         if is_closed:
@@ -471,7 +478,7 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, ste
             comp, lo, co, _ = r
             t0 = time.perf_counter()
             state_closed = jax.block_until_ready(comp(jax.random.split(key, B0)))
-            res["compile"]["reset_closed"] = {"envs": B0, "lower_s": lo, "compile_s": co,
+            res["compile"]["reset_other"] = {"envs": B0, "lower_s": lo, "compile_s": co,
                                               "run_s": time.perf_counter() - t0}
         compiled = {id(t): wait(t.future) for t in group}   # the whole group, before any timing
         t_compiled = time.perf_counter()
@@ -485,7 +492,7 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, ste
                 continue
             comp, lo, co = r
             env = E[t.variant]
-            src, st0 = (E["_reset_closed"], state_closed) if is_closed else (open_env, state_open)
+            src, st0 = (E["_reset_other"], state_closed) if is_closed else (open_env, state_open)
             row = time_variant(comp, _canon(adapt_state(st0, src, env, t.envs)), steps, reps, deadline,
                                env.cfg.n_substeps)
             row.update({"lower_s": lo, "compile_s": co})
@@ -495,7 +502,7 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, ste
                 row["fell_frac"] = float(np.mean(y["terminated"].max(axis=0) > 0)) if "terminated" in y else None
                 row["nan_terminations"] = int(y["nan_terminations"].sum()) if "nan_terminations" in y else None
                 qp = {k: _stats(v) for k, v in y.items() if k.startswith("qp/")}
-                if qp and t.variant in ("qp", "full", "full_closed"):
+                if qp and t.variant in ("qp", "full", "full_closed", "full_open"):
                     res["qp_residuals"][name] = qp
             res["variants"][name] = row
             res["compile"][name] = {"lower_s": lo, "compile_s": co}
@@ -507,14 +514,14 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, closed: bool, ste
             log(f"{name}: {row['policy_steps_per_s']:,.0f} policy steps/s ({row['ms_per_policy_step']:.2f} ms/step), "
                 f"compile {lo:.1f}+{co:.1f} s"
                 + (f", fell {row['fell_frac']:.2f}" if row.get("fell_frac") is not None else ""))
-            _derive(res, B0, breakdown_envs, closed)
+            _derive(res, B0, breakdown_envs, compare)
             save()
         last_group_s = time.perf_counter() - t_group
         res["groups"].append({"tasks": g_names, "compile_wall_s": t_compiled - t_group,
                               "total_wall_s": last_group_s})
         save()
     pool.shutdown(wait=False, cancel_futures=True)
-    _derive(res, B0, breakdown_envs, closed)
+    _derive(res, B0, breakdown_envs, compare)
     save()
     return res
 
@@ -539,7 +546,7 @@ def time_variant(comp, st, steps: int, reps: int, deadline: float, n_substeps: i
             "ms_per_policy_step": 1e3 * dt / steps, "rep_s": times, "first_call_s": first, "_ys": ys}
 
 
-def _derive(res: dict, B0: int, breakdown_envs, closed: bool) -> None:
+def _derive(res: dict, B0: int, breakdown_envs, compare: bool) -> None:
     v = res["variants"]
     ms = {k: v[f"{k}@{B0}"]["ms_per_policy_step"] for k in BREAKDOWN if f"{k}@{B0}" in v}
     if breakdown_envs and len(ms) >= 2 and "full" in ms:
@@ -553,17 +560,22 @@ def _derive(res: dict, B0: int, breakdown_envs, closed: bool) -> None:
                 parts[name] = ms[hi] - ms[lo]
         if "assembly" in ms and "pd_env" not in ms and "bare" in ms:
             parts["gait_traj_obs_and_tsid_assembly"] = ms["assembly"] - ms["bare"]
-        res["breakdown"] = {"envs": B0, "ms_per_policy_step": ms, "parts_ms": parts,
-                            "shares_of_full": {k: x / ms["full"] for k, x in parts.items()}}
-    if closed and f"full_closed@{B0}" in v and f"full@{B0}" in v:
-        fc, fo = v[f"full_closed@{B0}"]["policy_steps_per_s"], v[f"full@{B0}"]["policy_steps_per_s"]
+        res["breakdown"] = {"envs": B0, "chain": res["config"].get("chain"), "ms_per_policy_step": ms,
+                            "parts_ms": parts, "shares_of_full": {k: x / ms["full"] for k, x in parts.items()}}
+    primary_closed = res["config"].get("chain") == "closed"
+    sfx = "_open" if primary_closed else "_closed"
+    if compare and f"full{sfx}@{B0}" in v and f"full@{B0}" in v:
+        # name the two models' rows closed / open whichever of them --chain made the primary
+        cl, op = ("", sfx) if primary_closed else (sfx, "")
+        fc, fo = (v[f"full{cl}@{B0}"]["policy_steps_per_s"], v[f"full{op}@{B0}"]["policy_steps_per_s"])
         out = {"envs": B0, "full_closed_over_open": fc / fo, "closed_cost": 1.0 - fc / fo,
                "default": "open" if 1.0 - fc / fo > 0.3 else "closed (costs <= 30%)"}
-        if f"bare_closed@{B0}" in v and f"bare@{B0}" in v:
-            out["bare_closed_over_open"] = (v[f"bare_closed@{B0}"]["policy_steps_per_s"]
-                                            / v[f"bare@{B0}"]["policy_steps_per_s"])
-            # the issue's target on the closed-chain model itself: controlled over its own bare physics
-            out["ratio_full_over_bare_closed"] = fc / v[f"bare_closed@{B0}"]["policy_steps_per_s"]
+        if f"bare{sfx}@{B0}" in v and f"bare@{B0}" in v:
+            bc, bo = v[f"bare{cl}@{B0}"]["policy_steps_per_s"], v[f"bare{op}@{B0}"]["policy_steps_per_s"]
+            out["bare_closed_over_open"] = bc / bo
+            # the issue's target on each model: controlled over its own bare physics
+            out["ratio_full_over_bare_closed"] = fc / bc
+            out["ratio_full_over_bare_open"] = fo / bo
         res["closed_chain"] = out
 
 
@@ -610,8 +622,9 @@ def format_table(res: dict) -> str:
         L += ["", f"closed chain at {cc['envs']} envs: full {cc['full_closed_over_open']:.3f} x open"
               + (f", bare {cc['bare_closed_over_open']:.3f} x open" if "bare_closed_over_open" in cc else "")
               + f"; closed costs {100 * cc['closed_cost']:.0f}% -> default {cc['default']}"
-              + (f"; closed controlled / closed bare {cc['ratio_full_over_bare_closed']:.3f} (target >= 0.7)"
-                 if "ratio_full_over_bare_closed" in cc else "")]
+              + (f"; controlled / bare: closed {cc['ratio_full_over_bare_closed']:.3f}, open "
+                 f"{cc['ratio_full_over_bare_open']:.3f} (target >= 0.7)"
+                 if "ratio_full_over_bare_open" in cc else "")]
     if res.get("qp_residuals"):
         L += ["", "closed-loop QP residuals (warm-started, per policy step over the timed steps; QP units):", "",
               "| run | prim_res mean: median / p99 / max | prim_res_max: median / p99 / max | frac <= 1e-3 "
@@ -645,10 +658,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="CPU-sized: 2 envs, 1 policy step, bare and full only")
     ap.add_argument("--envs", default=None, help="comma-separated batch sizes (default 1024,4096,8192; quick 2)")
     ap.add_argument("--breakdown-envs", type=int, default=None,
-                    help="batch size of the ablation breakdown and the closed chain (default 4096; 0 = none)")
-    ap.add_argument("--no-closed", action="store_true", help="skip the closed-chain comparison")
+                    help="batch size of the ablation breakdown and the comparison group (default 4096; 0 = none)")
+    ap.add_argument("--chain", choices=("closed", "open"), default=None,
+                    help="robot model of the size sweep and the breakdown (default: the env's, "
+                         "EnvConfig.closed_chain); the other model is the comparison group")
+    ap.add_argument("--no-closed", "--no-compare", dest="no_closed", action="store_true",
+                    help="skip the comparison group (the other robot model)")
     ap.add_argument("--no-parts", action="store_true",
-                    help="skip the ablation variants behind the shares (pd_env, assembly, qp); keeps the closed chain")
+                    help="skip the ablation variants behind the shares (pd_env, assembly, qp); keeps the comparison")
     ap.add_argument("--steps", type=int, default=None, help="policy steps per timed call (default 5; quick 1)")
     ap.add_argument("--reps", type=int, default=None, help="timed calls after a warm-up call (default 3; quick 1)")
     ap.add_argument("--budget-s", type=float, default=None,
@@ -671,16 +688,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     check(budget > 0, f"--budget-s {budget} must be > 0")
     workers = args.compile_workers if args.compile_workers is not None else (4 if _compat.on_gpu() else 2)
     check(workers >= 1, f"--compile-workers {workers} must be >= 1")
-    # the size sweep and the breakdown run the open chain; the closed chain (the env default since
-    # the third session) is the comparison group at --breakdown-envs, as the issue's 30 % rule needs
-    base = dataclasses.replace(EnvConfig(), closed_chain=False)
+    # the size sweep and the breakdown run the env's default model (the closed chain since the third
+    # session) unless --chain says otherwise; the other model is the comparison group at
+    # --breakdown-envs, as the issue's 30 % rule needs
+    base = EnvConfig()
+    if args.chain is not None:
+        base = dataclasses.replace(base, closed_chain=args.chain == "closed")
     base = with_qp_cli(base, args)
     if args.normal_rows is not None:
         base = base.with_tsid(normal_rows=args.normal_rows)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     closed = not args.no_closed and (bd > 0)
-    log(f"bench-env on {jax.devices()[0].device_kind}: envs {envs}, breakdown {bd or 'none'}, closed {closed}, "
+    log(f"bench-env on {jax.devices()[0].device_kind}: {'closed' if base.closed_chain else 'open'} chain, "
+        f"envs {envs}, breakdown {bd or 'none'}, compare {closed}, "
         f"{steps} steps x {reps} reps, budget {budget:.0f} s, {workers} compile workers -> {out}")
     res = run_bench(envs, bd or None, closed, steps, reps, base, budget, workers, q, out,
                     **({"variants_bd": ()} if args.no_parts else {}))

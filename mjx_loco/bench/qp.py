@@ -93,7 +93,7 @@ def _parse(argv):
     p.add_argument("--perturb", type=float, default=0.01, help="relative size of the q/l/u perturbation")
     p.add_argument("--accel-box", action="store_true", help="add |qdd| <= 500 rows (m = 68)")
     p.add_argument("--bandwidth", type=float, default=None, help="memory bandwidth in GB/s (default: table)")
-    p.add_argument("--matvec", default=None, choices=("einsum", "reduce"),
+    p.add_argument("--matvec", default=None, choices=("einsum", "reduce", "symmetric"),
                    help="QPSettings.matvec for both settings (speed only; default: the settings' own)")
     p.add_argument("--unroll", type=int, default=None, help="QPSettings.unroll for both settings (speed only)")
     p.add_argument("--triangular", default=None, choices=TRIANGULAR,
@@ -103,8 +103,13 @@ def _parse(argv):
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
     p.add_argument("--pallas-warps", default="16",
-                   help="comma-separated Triton warps per program for the pallas rows (default 16, "
-                        "QPSettings' default)")
+                   help="comma-separated Triton warps per program for the fused-kernel rows (default 16, "
+                        "QPSettings' default; 'none': no fused rows)")
+    p.add_argument("--loop-warps", default="",
+                   help="comma-separated Triton warps per program for extra loop-kernel rows loopk-wK "
+                        "(the 'loopk' row keeps the controller's own; default: none)")
+    p.add_argument("--loop-sym", action="store_true",
+                   help="also time the loop kernel with QPSettings.matvec='symmetric' (rows loopk-sym*)")
     p.add_argument("--warm-scaling", action=argparse.BooleanOptionalAction, default=None,
                    help="warm XLA rows: one Ruiz step from the previous solution's equilibration (QPSettings "
                         "scaling=1, warm_scaling=True), or with --no-warm-scaling OSQP's 10 from the identity "
@@ -115,12 +120,18 @@ def _parse(argv):
         a.warm_backends = [s.strip() for s in a.warm_backends.split(",") if s.strip()]
         check(a.warm_backends and all(b in ("xla", "pallas") for b in a.warm_backends),
               f"--warm-backends {a.warm_backends}: allowed: comma-separated xla, pallas")
-    try:
-        a.pallas_warps = [int(s) for s in a.pallas_warps.split(",") if s.strip()]
-    except ValueError:
-        raise UsageError(f"--pallas-warps {a.pallas_warps!r}: need comma-separated integers (1, 2, 4, 8, 16)") from None
-    check(a.pallas_warps and all(w in (1, 2, 4, 8, 16) for w in a.pallas_warps),
-          f"--pallas-warps {a.pallas_warps}: allowed: 1, 2, 4, 8, 16")
+    def warps(flag, text, empty_ok):
+        if text.strip().lower() == "none" or (empty_ok and not text.strip()):
+            return []
+        try:
+            w = [int(s) for s in text.split(",") if s.strip()]
+        except ValueError:
+            raise UsageError(f"{flag} {text!r}: need comma-separated integers (1, 2, 4, 8, 16)") from None
+        check(w and all(k in (1, 2, 4, 8, 16) for k in w), f"{flag} {text!r}: allowed: 1, 2, 4, 8, 16")
+        return w
+
+    a.pallas_warps = warps("--pallas-warps", a.pallas_warps, False)
+    a.loop_warps = warps("--loop-warps", a.loop_warps, True)
     if a.batches is None:
         a.batches = "8" if a.quick else "4096,8192,16384"
     try:
@@ -324,6 +335,13 @@ def _main(argv: Sequence[str] | None = None) -> None:
     # "loopk": the warm XLA row's settings with the iterations as one Pallas kernel per QP
     # (QPSettings.loop="pallas"; XLA's setup, so it keeps the warm-started scaling)
     loop_s = {"loopk": dataclasses.replace(warm_s, loop="pallas").validate()} if "pallas" in a.warm_backends else {}
+    if loop_s:   # the loop kernel at other warp counts (Triton num_warps = QPSettings.pallas_warps),
+        # and with --loop-sym its matvec="symmetric" form (alternating S w / Sᵀ w, lazy L⁻¹ loads)
+        base_l = loop_s["loopk"]
+        forms = [("", base_l.matvec)] + ([("-sym", "symmetric")] if a.loop_sym else [])
+        loop_s = {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
+                      base_l, matvec=mv, pallas_warps=base_l.pallas_warps if w is None else w).validate()
+                  for tag, mv in forms for w in [None] + list(a.loop_warps)}
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),
@@ -478,7 +496,7 @@ def _table(result: dict, out: Path) -> None:
         print(f"fused kernel floor: {ff['ops'] / 1e6:.2f} M ops and {ff['bytes'] / 1e3:.1f} kB per QP "
               f"(tiles {ff['N']}x{ff['M']})")
     for r in result["results"]:
-        for key in [k for k in r if k in ("cold", "warm", "loopk") or k.startswith("fused")]:
+        for key in [k for k in r if k in ("cold", "warm") or k.startswith(("fused", "loopk"))]:
             c = r[key]
             frac = "?" if c["frac_of_bandwidth"] is None else f"{100 * c['frac_of_bandwidth']:.0f}%"
             print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c['first_call_s']:.1f} | "

@@ -133,7 +133,10 @@ class QPSettings:
     polish_refine: int = 10          # iterative-refinement steps of polishing (OSQP: 3), see below
     prox_every: int = 25             # refresh the proximal centre every k iterations (0 = only at ρ updates)
     unroll: int = 1                  # lax.fori_loop unroll factor (speed only)
-    matvec: str = "einsum"           # "einsum" (batched dot) or "reduce" (multiply + sum); speed only
+    # "einsum" (batched dot) or "reduce" (multiply + sum): speed only. "symmetric": the loop kernel
+    # (loop="pallas") alternates S w and Sᵀ w between iterations (S is symmetric) and loads L⁻¹Aᵀ
+    # and L⁻¹ only at the proximal refreshes (qp/fused.py _segments); XLA's loop runs it as einsum.
+    matvec: str = "einsum"
     # How _factor gets L⁻¹ and L⁻¹Aᵀ from L = chol(K): "trsm" (one batched triangular solve for
     # [Aᵀ, I], jax.scipy.linalg.solve_triangular) or "blocked" (L⁻¹ by recursive 2×2 blocking with
     # batched matmuls, `tri_inv_blocked`, then L⁻¹Aᵀ as one matmul). Same algebra; the same cold
@@ -216,8 +219,8 @@ class QPSettings:
             bad(f"QPSettings.polish_rounds={self.polish_rounds!r}; must be an int >= 0")
         if not (isinstance(self.polish_refine, int) and self.polish_refine >= 0):
             bad(f"QPSettings.polish_refine={self.polish_refine!r}; must be an int >= 0")
-        if self.matvec not in ("einsum", "reduce"):
-            bad(f"QPSettings.matvec={self.matvec!r}; allowed: einsum, reduce")
+        if self.matvec not in ("einsum", "reduce", "symmetric"):
+            bad(f"QPSettings.matvec={self.matvec!r}; allowed: einsum, reduce, symmetric")
         if not (isinstance(self.prox_every, int) and self.prox_every >= 0):
             bad(f"QPSettings.prox_every={self.prox_every!r}; must be an int >= 0")
         if not (isinstance(self.unroll, int) and self.unroll >= 1):

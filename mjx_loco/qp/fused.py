@@ -114,38 +114,58 @@ def _kmtv(Mat, v):           # in a kernel: Mat^T @ v (contract the first axis)
     return jnp.sum(Mat * v[:, None], axis=0)
 
 
-def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha):
+def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha, sym=False):
     """Inside a kernel: `iters` condensed ADMM iterations (admm._admm_loop's body) in segments of
     `prox_every`, each later segment after a proximal-centre refresh (admm._solve_flat's prox:
     x_c = x̃(ρz - y), b = L⁻¹(q - σ x_c), c = -(L⁻¹Aᵀ)ᵀ b), as the XLA path schedules them.
-    X = L⁻¹, Bt = L⁻¹Aᵀ, S = Btᵀ Bt. Returns (z, y, y_prev, b)."""
+    X = L⁻¹, Bt = L⁻¹Aᵀ, S = Btᵀ Bt (each an array, or a zero-argument callable that loads it:
+    the loop kernel loads Bt and L⁻¹ only at a refresh, so they hold no registers through the
+    iterations). Returns (z, y, y_prev, b).
+
+    sym (QPSettings.matvec="symmetric"): the iterations run in pairs, S w by a reduction over
+    S's rows, then Sᵀ w over its columns (S is symmetric, so the algebra is the same). A
+    reduction over one axis leaves its result laid out along the other axis; alternating the
+    axes hands each matvec's output to the next in the layout it already has, where the
+    one-axis form must move the vector across the program's threads every iteration."""
     inv_rho = 1.0 / rho_vec
+    get = lambda a: a() if callable(a) else a      # noqa: E731
 
     mv, mtv = _kmv, _kmtv
 
-    def it(_, c):
+    def step(c, matvec):
         z, y, _yp, b, cvec = c
-        zt = mv(S, rho_vec * z - y) + cvec
+        zt = matvec(get(S), rho_vec * z - y) + cvec
         v = alpha * zt + (1.0 - alpha) * z
         zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
         return zn, y + rho_vec * (v - zn), y, b, cvec
 
+    it = lambda _, c: step(c, mv)                                    # noqa: E731
+    pair = lambda _, c: step(step(c, mv), mtv)                       # noqa: E731
+
+    def run(k, c):                  # k iterations
+        if not sym:
+            return jax.lax.fori_loop(0, k, it, c)
+        if k // 2:
+            c = jax.lax.fori_loop(0, k // 2, pair, c)
+        return step(c, mv) if k % 2 else c
+
     def refresh(c):
         z, y, yp, b, _ = c
-        xc = mtv(X, mv(Bt, rho_vec * z - y) - b)
-        b = mv(X, qs - sig * xc)
-        return z, y, yp, b, -mtv(Bt, b)
+        Btv, Xv = get(Bt), get(X)
+        xc = mtv(Xv, mv(Btv, rho_vec * z - y) - b)
+        b = mv(Xv, qs - sig * xc)
+        return z, y, yp, b, -mtv(Btv, b)
 
-    carry = (z, y, y, b, -mtv(Bt, b))
+    carry = (z, y, y, b, -mtv(get(Bt), b))
     seg = prox_every if prox_every > 0 else max(iters, 1)
     first = min(seg, iters)
     n_full, rest = divmod(iters - first, seg)
     if first:
-        carry = jax.lax.fori_loop(0, first, it, carry)
+        carry = run(first, carry)
     if n_full:
-        carry = jax.lax.fori_loop(0, n_full, lambda _, c: jax.lax.fori_loop(0, seg, it, refresh(c)), carry)
+        carry = jax.lax.fori_loop(0, n_full, lambda _, c: run(seg, refresh(c)), carry)
     if rest:
-        carry = jax.lax.fori_loop(0, rest, it, refresh(carry))
+        carry = run(rest, refresh(carry))
     z, y, y_prev, b, _ = carry
     return z, y, y_prev, b
 
@@ -408,13 +428,17 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
 # (H100), so ~170 ns saved of the controller's ~600. Not yet run on a GPU.
 
 def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
-                 zo_ref, yo_ref, ypo_ref, bo_ref, *, iters, prox_every, alpha):
-    S, Bt, X = S_ref[...], Bt_ref[...], X_ref[...]
+                 zo_ref, yo_ref, ypo_ref, bo_ref, *, iters, prox_every, alpha, sym):
     qs, b = qs_ref[...], b_ref[...]
     z, y = z_ref[...], y_ref[...]
     rho_vec, ls, us = rv_ref[...], l_ref[...], u_ref[...]
     sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
-    z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha)
+    if sym:   # QPSettings.matvec="symmetric": L⁻¹Aᵀ and L⁻¹ loaded at each refresh only
+        S, Bt, X = S_ref[...], (lambda: Bt_ref[...]), (lambda: X_ref[...])
+    else:
+        S, Bt, X = S_ref[...], Bt_ref[...], X_ref[...]
+    z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha,
+                                sym=sym)
     zo_ref[...] = z
     yo_ref[...] = y
     ypo_ref[...] = y_prev
@@ -441,7 +465,7 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
             jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)))
     interpret, vec, mat, kw = _program_specs(settings, interpret)
     kernel = functools.partial(_loop_kernel, iters=int(settings.iters), prox_every=int(settings.prox_every),
-                               alpha=float(settings.alpha))
+                               alpha=float(settings.alpha), sym=settings.matvec == "symmetric")
     zo, yo, ypo, bo = pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, M), f32),
