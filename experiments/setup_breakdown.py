@@ -137,6 +137,17 @@ def main(argv=None):
         for t in ("blocked", "blocked_chol") for lp in ("xla", "pallas")}
     loopk = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y, rho_vec,
                                                      lo, hi, F.sig, st)[:2])
+    # session 10: the loop kernel as the controller runs it since (2 warps, matvec="symmetric":
+    # paired S w / Sᵀ w, L⁻¹Aᵀ and L⁻¹ loaded at the refreshes only); and the controller's setting
+    # at 1 iteration, i.e. its setup alone
+    st_s10 = dataclasses.replace(st, matvec="symmetric", pallas_warps=2)
+    loopk_s10 = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y, rho_vec,
+                                                         lo, hi, F.sig, st_s10)[:2])
+    ctrl_fns["loop_pallas_blocked_chol_sym_w2"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
+        P, q, A, l, u, dataclasses.replace(ctrl, loop="pallas", triangular="blocked_chol", matvec="symmetric",
+                                           pallas_warps=2), warm=w).x)
+    ctrl_1 = jax.jit(lambda P, q, A, l, u, w: admm.solve(
+        P, q, A, l, u, dataclasses.replace(ctrl, iters=1, triangular="blocked_chol"), warm=w).x)
 
     rows = {}
     ruiz_old = jax.jit(lambda P, q, A: ruiz_rewriting(P, q, A, 10)[:3])
@@ -145,12 +156,14 @@ def main(argv=None):
                            ("cholesky", chol, (K,)), ("trsm_[At,I]", trsm, (L, As)), ("form_S", sform, (W,)),
                            (f"admm_loop_{a.iters}", loop, (F, z0, y0)),
                            (f"admm_loop_{a.iters}_kernel", loopk, (F, z0, y0)),
+                           (f"admm_loop_{a.iters}_kernel_sym_w2", loopk_s10, (F, z0, y0)),
                            ("alt_blocked_Linv_and_LinvAt", blocked, (L, As)),
                            ("alt_chol_inv_blocked_and_LinvAt_from_K", chol_blocked, (K, As)),
                            *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
                              for (k, t) in whole),
                            *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
-                             for lp, fn in ctrl_fns.items())):
+                             for lp, fn in ctrl_fns.items()),
+                           ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev))):
         med, first = timed(fn, *args, reps=a.reps)
         rows[name] = {"ms": med * 1e3, "ns_per_qp": med / B * 1e9, "first_call_s": first}
         print(f"{name:30s} {med * 1e3:9.3f} ms  {med / B * 1e9:8.1f} ns/QP  (first call {first:.2f} s)", flush=True)

@@ -301,7 +301,10 @@ def measure_ceilings(big: bool) -> dict:
     key = jax.random.PRNGKey(1)
     x = jax.random.normal(key, (n,), jnp.float32)
     a = jax.random.normal(key, (k, k), jnp.float32)
-    copy = jax.jit(lambda v: v * 1.0001 + 0.5)
+    # 10 passes per call, so that a call's host overhead (dispatch, a Python thread holding the GIL)
+    # is small next to it: one pass over 1 GiB is ~0.7 ms on an H100
+    passes = 10
+    copy = jax.jit(lambda v: lax.fori_loop(0, passes, lambda _, w: w * 1.0001 + 0.5, v))
     mm = jax.jit(lambda u: jnp.matmul(u, u, precision=lax.Precision.HIGHEST))
 
     def med(fn, arg, reps=5):
@@ -314,8 +317,8 @@ def measure_ceilings(big: bool) -> dict:
         return float(np.median(ts))
 
     tc, tm = med(copy, x), med(mm, a)
-    return {"copy_bytes_per_s": 2 * 4 * n / tc, "matmul_f32_highest_flops_per_s": 2 * k**3 / tm,
-            "copy_elems": n, "matmul_k": k}
+    return {"copy_bytes_per_s": passes * 2 * 4 * n / tc, "matmul_f32_highest_flops_per_s": 2 * k**3 / tm,
+            "copy_elems": n, "copy_passes": passes, "matmul_k": k}
 
 
 def floor_table(fl: dict, ceil: dict, envs: Sequence[int]) -> dict:
@@ -421,6 +424,12 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
         except cf.TimeoutError:
             return None
 
+    # the device's ceilings (METHOD.md: count the floor first), before any compile thread starts:
+    # until session 10 they were timed while the first group compiled, and the compile threads'
+    # host load made the copy bandwidth read 46-133 GB/s on an H100 (its HBM3 does ~3 TB/s)
+    t0 = time.perf_counter()
+    ceil = measure_ceilings(big=_compat.on_gpu() and not quick)
+    ceil_s = time.perf_counter() - t0
     state_open = state_closed = None
     fut_reset = pool.submit(timed_compile, low_reset.compile)
     last_group_s = 0.0
@@ -450,12 +459,10 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
             for t in group:
                 t.future = pool.submit(job, t, av_open)
         if gi == 0:   # the floor (METHOD.md: two numbers first), while the first group compiles
-            t0 = time.perf_counter()
-            ceil = measure_ceilings(big=_compat.on_gpu() and not quick)
             fl = {"bare": floor_counts(open_env, av_open, controlled=False),
                   "full": floor_counts(E["full"], av_open, controlled=True)}
             res["floor"] = {"ceilings": ceil, "counts": fl, "table": floor_table(fl, ceil, [B0] + list(envs)),
-                            "measure_s": time.perf_counter() - t0}
+                            "measure_s": ceil_s}
             log("floor: " + format_floor(res["floor"]))
             save()
             r = wait(fut_reset)

@@ -733,7 +733,14 @@ def controller_qp_settings(iters: int = 50, **kw):
     With TSIDConfig.single_stance (the env's default since session 9), on an H100 at 4096 envs:
     open chain 0.637 of bare physics with XLA's loop and the blocked inverse, 0.669-0.671 with the
     loop kernel and blocked_chol; closed chain 0.719 with them; 1024 flat closed-chain envs walk
-    99.8 % at 0.526 m/s with a mean residual of 3.1e-4 (BENCHMARKS.md, docs/RESULTS.md). `backend="pallas"` (the fused kernel) takes no start scaling, so
+    99.8 % at 0.526 m/s with a mean residual of 3.1e-4 (BENCHMARKS.md, docs/RESULTS.md).
+    - `pallas_warps=2, matvec="symmetric"` (session 10): the loop kernel with 2 Triton warps per
+      program instead of 16, its iterations in S w / Sᵀ w pairs and L⁻¹Aᵀ, L⁻¹ loaded only at the
+      proximal refreshes (qp/fused.py _segments). On an H100, 16384 closed-chain single-stance
+      QPs: 3.36M QPs/s against 2.57M (bench.qp, one run, warps 1-16 with and without the pairs);
+      the closed-chain env at 1024 / 4096 / 8192 envs 0.800 / 0.757 / 0.708 of bare physics against
+      0.776 / 0.691 / 0.677 (a second run: 4096 0.726, 8192 0.721). On the CPU neither changes
+      anything (XLA's loop, where "symmetric" is einsum). `backend="pallas"` (the fused kernel) takes no start scaling, so
     QPSettings.with_backend restores 10 steps for it. The tick solve (first ms after each policy
     tick, EnvConfig.qp_tick) keeps OSQP's 10 steps from the identity: tick_qp_settings."""
     from mjx_loco.qp import QPSettings
@@ -742,6 +749,8 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("warm_scaling", True)
     kw.setdefault("triangular", "auto")
     kw.setdefault("loop", "auto")
+    kw.setdefault("pallas_warps", 2)
+    kw.setdefault("matvec", "symmetric")
     return QPSettings.warm(iters, **kw)
 
 

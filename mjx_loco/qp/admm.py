@@ -172,8 +172,11 @@ class QPSettings:
     # "xla" (the cold default's ρ updates need it).
     loop: str = "xla"
     # Triton warps per program of the fused kernels (speed only). 16: on an H100, 16384 random
-    # n 42 / m 58 QPs at 50 iterations ran at 0.31M, 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32
-    # (experiments/fused_quick.py, docs/bench/h100-s6/).
+    # n 42 / m 58 QPs at 50 iterations, the whole-solve kernel (backend="pallas") ran at 0.31M,
+    # 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32 (experiments/fused_quick.py, docs/bench/h100-s6/).
+    # The loop kernel (loop="pallas") holds only S through its iterations and runs best with 2:
+    # the controller's setting sets 2 (control.tsid.controller_qp_settings; session 10, bench.qp
+    # loopk-* rows, 2.68M-3.36M QPs/s at 2 warps against 2.31M-2.57M at 16, H100).
     pallas_warps: int = 16
 
     @staticmethod
