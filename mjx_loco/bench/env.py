@@ -385,7 +385,7 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
     log(f"plan: {len(tasks)} timed variants in {len(groups)} groups: "
         + " | ".join(", ".join(f"{t.variant}@{t.envs}" for t in g) for g in groups))
     E = make_envs(base, variants)
-    open_env = E["_reset_primary"]
+    prim_env = E["_reset_primary"]
     Bmax = max(t.envs for t in tasks if not t.variant.endswith(OTHER))
     res: dict = {"config": {"envs": list(envs), "breakdown_envs": breakdown_envs, "compare_chains": compare,
                             "chain": "closed" if base.closed_chain else "open",
@@ -404,9 +404,9 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
     reset_fn = lambda e: (lambda k: _canon(jax.vmap(e.reset)(k)))   # noqa: E731
     # ---- the open reset is traced once here: its output avals are every runner's input avals
     t0 = time.perf_counter()
-    low_reset = jax.jit(reset_fn(open_env)).lower(jax.random.split(key, Bmax))
+    low_reset = jax.jit(reset_fn(prim_env)).lower(jax.random.split(key, Bmax))
     lo_reset = time.perf_counter() - t0
-    av_open = _out_avals(low_reset)
+    av_prim = _out_avals(low_reset)
 
     def timed_compile(fn):
         t0 = time.perf_counter()
@@ -430,7 +430,7 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
     t0 = time.perf_counter()
     ceil = measure_ceilings(big=_compat.on_gpu() and not quick)
     ceil_s = time.perf_counter() - t0
-    state_open = state_closed = None
+    state_prim = state_other = None
     fut_reset = pool.submit(timed_compile, low_reset.compile)
     last_group_s = 0.0
     for gi, group in enumerate(groups):
@@ -440,27 +440,27 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
             res["skipped"] += [f"{n} (budget: the last group took {last_group_s:.0f} s)" for n in g_names]
             save()
             continue
-        is_closed = group[0].variant.endswith(OTHER)   # the other model's group
-        fut_closed_reset = None
-        if is_closed:
+        is_other = group[0].variant.endswith(OTHER)   # the other model's group
+        fut_other_reset = None
+        if is_other:
             ce = E["_reset_other"]
 
-            def closed_job():
+            def other_job():
                 t0 = time.perf_counter()
                 low = jax.jit(reset_fn(ce)).lower(jax.random.split(key, B0))
                 t1 = time.perf_counter()
                 comp = low.compile()
                 return comp, t1 - t0, time.perf_counter() - t1, _out_avals(low)
 
-            fut_closed_reset = pool.submit(closed_job)
+            fut_other_reset = pool.submit(other_job)
             for t in group:
-                t.future = pool.submit(lambda t=t: job(t, fut_closed_reset.result()[3]))
+                t.future = pool.submit(lambda t=t: job(t, fut_other_reset.result()[3]))
         else:
             for t in group:
-                t.future = pool.submit(job, t, av_open)
+                t.future = pool.submit(job, t, av_prim)
         if gi == 0:   # the floor (METHOD.md: two numbers first), while the first group compiles
-            fl = {"bare": floor_counts(open_env, av_open, controlled=False),
-                  "full": floor_counts(E["full"], av_open, controlled=True)}
+            fl = {"bare": floor_counts(prim_env, av_prim, controlled=False),
+                  "full": floor_counts(E["full"], av_prim, controlled=True)}
             res["floor"] = {"ceilings": ceil, "counts": fl, "table": floor_table(fl, ceil, [B0] + list(envs)),
                             "measure_s": ceil_s}
             log("floor: " + format_floor(res["floor"]))
@@ -472,19 +472,19 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
                 return res
             comp, co = r
             t0 = time.perf_counter()
-            state_open = jax.block_until_ready(comp(jax.random.split(key, Bmax)))
+            state_prim = jax.block_until_ready(comp(jax.random.split(key, Bmax)))
             res["compile"]["reset_primary"] = {"envs": Bmax, "lower_s": lo_reset, "compile_s": co,
                                             "run_s": time.perf_counter() - t0}
             log(f"reset {Bmax} envs: lower {lo_reset:.1f} s, compile {co:.1f} s, run {time.perf_counter() - t0:.1f} s")
-        if is_closed:
-            r = wait(fut_closed_reset)
+        if is_other:
+            r = wait(fut_other_reset)
             if r is None:
-                res["skipped"] += [f"{n} (budget: closed reset not compiled)" for n in g_names]
+                res["skipped"] += [f"{n} (budget: the other model's reset not compiled)" for n in g_names]
                 save()
                 continue
             comp, lo, co, _ = r
             t0 = time.perf_counter()
-            state_closed = jax.block_until_ready(comp(jax.random.split(key, B0)))
+            state_other = jax.block_until_ready(comp(jax.random.split(key, B0)))
             res["compile"]["reset_other"] = {"envs": B0, "lower_s": lo, "compile_s": co,
                                               "run_s": time.perf_counter() - t0}
         compiled = {id(t): wait(t.future) for t in group}   # the whole group, before any timing
@@ -499,7 +499,7 @@ def run_bench(envs: Sequence[int], breakdown_envs: int | None, compare: bool, st
                 continue
             comp, lo, co = r
             env = E[t.variant]
-            src, st0 = (E["_reset_other"], state_closed) if is_closed else (open_env, state_open)
+            src, st0 = (E["_reset_other"], state_other) if is_other else (prim_env, state_prim)
             row = time_variant(comp, _canon(adapt_state(st0, src, env, t.envs)), steps, reps, deadline,
                                env.cfg.n_substeps)
             row.update({"lower_s": lo, "compile_s": co})
@@ -706,11 +706,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         base = base.with_tsid(normal_rows=args.normal_rows)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    closed = not args.no_closed and (bd > 0)
+    compare = not args.no_closed and (bd > 0)
     log(f"bench-env on {jax.devices()[0].device_kind}: {'closed' if base.closed_chain else 'open'} chain, "
-        f"envs {envs}, breakdown {bd or 'none'}, compare {closed}, "
+        f"envs {envs}, breakdown {bd or 'none'}, compare {compare}, "
         f"{steps} steps x {reps} reps, budget {budget:.0f} s, {workers} compile workers -> {out}")
-    res = run_bench(envs, bd or None, closed, steps, reps, base, budget, workers, q, out,
+    res = run_bench(envs, bd or None, compare, steps, reps, base, budget, workers, q, out,
                     **({"variants_bd": ()} if args.no_parts else {}))
     print(f"wrote {out / 'bench_env.json'}", flush=True)
     print(format_table(res), flush=True)
