@@ -425,7 +425,10 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
 # serial setup loops make it no faster overall. This kernel takes the XLA setup's products
 # (S, L⁻¹Aᵀ, L⁻¹, c, b) and runs only the loop, with the same proximal refreshes: one read of
 # ~35 kB per QP, then arithmetic. Prediction before timing: ~130-190 ns per QP for 50 iterations
-# (H100), so ~170 ns saved of the controller's ~600. Not yet run on a GPU.
+# (H100), so ~170 ns saved of the controller's ~600. Measured (H100, experiments/setup_breakdown.py,
+# 16384 QPs): 174.7 ns at n 50 / m 58 with 16 warps (session 9); at the controller's n 38 / m 42,
+# 191.6 ns with 16 warps and 103.4 with 2 warps and the paired matvec (session 10, the
+# controller's setting since).
 
 def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
                  zo_ref, yo_ref, ypo_ref, bo_ref, *, iters, prox_every, alpha, sym):
