@@ -80,7 +80,7 @@ from mjx_loco import terrain as T
 from mjx_loco.control import trajectories as traj
 from mjx_loco.control import tsid as tsid_lib
 from mjx_loco.qp import QPSettings
-from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, TRIANGULAR as QP_TRIANGULAR
+from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, MATVECS as QP_MATVECS, TRIANGULAR as QP_TRIANGULAR
 from mjx_loco.common import UsageError, check, choice
 
 TERM_NAMES = ("vx", "vy", "swx", "swy", "swz", "swh", "swf", "a")   # eq. (9), in the order of w
@@ -867,7 +867,7 @@ def add_qp_cli(p) -> None:
                    help="the ADMM iterations as XLA ops or one Pallas kernel per QP (QPSettings.loop; controller default auto = the kernel on a GPU)")
     p.add_argument("--qp-warps", type=int, default=None,
                    help="Triton warps per program of the QP kernels (QPSettings.pallas_warps: 1, 2, 4, 8, 16 or 32)")
-    p.add_argument("--qp-matvec", default=None, choices=("einsum", "reduce", "symmetric"),
+    p.add_argument("--qp-matvec", default=None, choices=QP_MATVECS,
                    help="QPSettings.matvec (speed only; symmetric: the loop kernel's paired S w / Sᵀ w form)")
 
 
@@ -877,8 +877,7 @@ def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
           f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
     cfg = cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
                       ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
-                      loop=args.qp_loop, warps=getattr(args, "qp_warps", None),
-                      matvec=getattr(args, "qp_matvec", None))
+                      loop=args.qp_loop, warps=args.qp_warps, matvec=args.qp_matvec)
     if args.single_stance is not None:
         cfg = cfg.with_tsid(single_stance=args.single_stance)
     return cfg

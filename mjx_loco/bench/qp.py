@@ -68,7 +68,7 @@ class _ArgParser(argparse.ArgumentParser):
 
 
 def _parse(argv):
-    from mjx_loco.qp.admm import TRIANGULAR
+    from mjx_loco.qp.admm import MATVECS, TRIANGULAR
     p = _ArgParser(prog="python -m mjx_loco.bench.qp", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--batches", default=None, help="comma-separated batch sizes (default 4096,8192,16384)")
@@ -93,7 +93,7 @@ def _parse(argv):
     p.add_argument("--perturb", type=float, default=0.01, help="relative size of the q/l/u perturbation")
     p.add_argument("--accel-box", action="store_true", help="add |qdd| <= 500 rows (m = 68)")
     p.add_argument("--bandwidth", type=float, default=None, help="memory bandwidth in GB/s (default: table)")
-    p.add_argument("--matvec", default=None, choices=("einsum", "reduce", "symmetric"),
+    p.add_argument("--matvec", default=None, choices=MATVECS,
                    help="QPSettings.matvec for both settings (speed only; default: the settings' own)")
     p.add_argument("--unroll", type=int, default=None, help="QPSettings.unroll for both settings (speed only)")
     p.add_argument("--triangular", default=None, choices=TRIANGULAR,

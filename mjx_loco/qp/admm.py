@@ -85,6 +85,7 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 BACKENDS = ("xla", "pallas", "auto")
 TRIANGULAR = ("trsm", "blocked", "blocked_chol", "auto")   # QPSettings.triangular
 LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
+MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -222,8 +223,8 @@ class QPSettings:
             bad(f"QPSettings.polish_rounds={self.polish_rounds!r}; must be an int >= 0")
         if not (isinstance(self.polish_refine, int) and self.polish_refine >= 0):
             bad(f"QPSettings.polish_refine={self.polish_refine!r}; must be an int >= 0")
-        if self.matvec not in ("einsum", "reduce", "symmetric"):
-            bad(f"QPSettings.matvec={self.matvec!r}; allowed: einsum, reduce, symmetric")
+        if self.matvec not in MATVECS:
+            bad(f"QPSettings.matvec={self.matvec!r}; allowed: {', '.join(MATVECS)}")
         if not (isinstance(self.prox_every, int) and self.prox_every >= 0):
             bad(f"QPSettings.prox_every={self.prox_every!r}; must be an int >= 0")
         if not (isinstance(self.unroll, int) and self.unroll >= 1):
