@@ -281,3 +281,140 @@ def test_loop_kernel_lowers_to_triton(n, m, matvec, monkeypatch):
     text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text
     assert verified == [True]
+
+
+# --- QPSettings.factor="pallas": K, L⁻¹, L⁻¹Aᵀ, S as one kernel per QP (fused.factor_call) ------
+
+def _scaled_factor_inputs(rng, B, n, m):
+    from mjx_loco.qp import admm
+    P, q, A, l, u = _random_qps(rng, B, n, m)
+    Ps, qs, As, *_ = admm._ruiz(jnp.asarray(P), jnp.asarray(q), jnp.asarray(A), 10)
+    rv = np.full((B, m), 0.01)
+    rv[:, : m // 6] = 10.0                    # equality rows: ρ_eq = 1e3 ρ
+    rv[:, 3 * (m // 6):3 * (m // 6) + 2] = 1e-6   # free rows
+    xc = rng.normal(size=(B, n))
+    return [np.asarray(a, np.float64) for a in (Ps, qs, xc, As, rv)]
+
+
+@pytest.mark.parametrize("n,m", [(5, 7), (38, 42), (50, 58)])
+def test_factor_kernel_matches_xla_factor(n, m):
+    """The kernel's products (S, L⁻¹Aᵀ, L⁻¹, b, c, σ) against admm._factor in float64: as close as
+    XLA's float32 blocked_chol (the same algebra, another summation order) and its trsm are. The
+    sizes: one tile with most of it padding, the closed chain's single-stance QP (3 tiles), and 4
+    tiles. A misplaced tile or a wrong block formula gives errors of the size of the entries."""
+    from mjx_loco.qp import admm
+    Ps, qs, xc, As, rv = _scaled_factor_inputs(np.random.default_rng(n), 3, n, m)
+    with jax.enable_x64(True):
+        ref = admm._factor(*(jnp.asarray(a) for a in (Ps, qs, xc, As, rv)), 1e-6, 1e6, "trsm")
+        ref = jax.tree.map(np.asarray, ref)
+    f32 = [jnp.asarray(a, jnp.float32) for a in (Ps, qs, xc, As, rv)]
+    S, Bt, X, b, c, sig, bad = (np.asarray(o) for o in fused.factor_call(*f32, 1e-6, 1e6, QPSettings.warm(5)))
+    N, M = 16 * -(-n // 16), 16 * -(-m // 16)        # whole 16×16 tiles
+    assert S.shape == (3, M, M) and Bt.shape == (3, N, M) and X.shape == (3, N, N)
+    # zeros past the true sizes
+    for a, (r, k) in ((S, (m, m)), (Bt, (n, m)), (X, (n, n))):
+        assert not a[:, r:, :].any() and not a[:, :, k:].any()
+    assert not b[:, n:].any() and not c[:, m:].any()
+    assert not bad.any()
+    np.testing.assert_allclose(sig, ref.sig, rtol=1e-5)
+    got = {"S": S[:, :m, :m], "Bt": Bt[:, :n, :m], "Linv": X[:, :n, :n], "b": b[:, :n], "cvec": c[:, :m]}
+    xla = {t: admm._factor(*f32, 1e-6, 1e6, t) for t in ("blocked_chol", "trsm")}
+    for k, v in got.items():
+        r = getattr(ref, k)
+        scale = np.abs(r).max()
+        e_k = np.abs(v - r).max() / scale
+        e_x = max(np.abs(np.asarray(getattr(xla[t], k)) - r).max() / scale for t in xla)
+        assert e_k <= 3 * e_x + 1e-6, (k, e_k, e_x)
+
+
+def test_factor_kernel_failed_factor_replaced():
+    """A non-convex P (K not positive definite): flagged, and L⁻¹ replaced by diag(1/√|K_ii|) as
+    admm._factor does, so the products stay finite and equal XLA's."""
+    from mjx_loco.qp import admm
+    Ps, qs, xc, As, rv = (jnp.asarray(a, jnp.float32) for a in _scaled_factor_inputs(np.random.default_rng(9), 2, 20, 30))
+    Ps = Ps.at[1].set(-50.0 * jnp.eye(20))
+    S, Bt, X, b, c, sig, bad = fused.factor_call(Ps, qs, xc, As, rv, 1e-6, 1e6, QPSettings.warm(5))
+    F = admm._factor(Ps, qs, xc, As, rv, 1e-6, 1e6, "blocked_chol")
+    np.testing.assert_array_equal(np.asarray(bad), [False, True])
+    np.testing.assert_array_equal(np.asarray(F.bad), [False, True])
+    assert np.isfinite(np.asarray(S)).all() and np.isfinite(np.asarray(X)).all()
+    np.testing.assert_allclose(np.asarray(X)[1, :20, :20], np.asarray(F.Linv)[1], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(S)[1, :30, :30], np.asarray(F.S)[1], rtol=1e-4, atol=1e-6)
+
+
+def test_solve_with_factor_kernel_controller_qps():
+    """The controller's setting (warm, one Ruiz step from the warm scaling, 50 iterations) on its
+    closed-chain QPs with the factorisation on the kernel, with XLA's loop and with the loop
+    kernel: as close to the float64 solve as the float32 XLA setups (trsm, blocked_chol) are,
+    with the same flags; the cold default with its ρ updates (a refactorisation inside lax.cond)
+    runs through it too."""
+    from mjx_loco.control.tsid import controller_qp_settings
+    from mjx_loco.qp import controller_qps
+    bt = controller_qps.controller_batch(8, seed=3, closed_chain=True)
+    arrs = _f32(bt.arrays)
+    sol = solve(*arrs, QPSettings.warm(200))
+    warm = QPWarmStart(x=sol.x, z=sol.z, y=sol.y, rho=sol.rho, scale_d=sol.scale_d, scale_e=sol.scale_e,
+                       scale_c=sol.scale_c)
+    q = arrs[1] * (1 + 0.01 * np.random.default_rng(2).normal(size=arrs[1].shape)).astype(np.float32)
+    arrs = (arrs[0], q) + tuple(arrs[2:])
+    st = dataclasses.replace(controller_qp_settings(), max_cond=1e6)
+    with jax.enable_x64(True):
+        w64 = QPWarmStart(*(np.asarray(v, np.float64) for v in (warm.x, warm.z, warm.y, warm.rho, warm.scale_d,
+                                                                 warm.scale_e, warm.scale_c)))
+        x64 = np.asarray(solve(*(np.asarray(a, np.float64) for a in arrs),
+                               dataclasses.replace(st, triangular="trsm"), warm=w64).x)
+    scale = np.maximum(1.0, np.abs(x64).max(-1))
+    err = lambda s: np.abs(np.asarray(s.x) - x64).max(-1) / scale       # noqa: E731
+    xla = [solve(*arrs, dataclasses.replace(st, triangular=t), warm=warm) for t in ("trsm", "blocked_chol")]
+    e_x = max(err(s).max() for s in xla)
+    for kw in ({"factor": "pallas"}, {"factor": "pallas", "loop": "pallas"}):
+        k = solve(*arrs, dataclasses.replace(st, **kw).validate(), warm=warm)
+        assert err(k).max() <= 3 * e_x + 1e-5, (kw, err(k), e_x)
+        np.testing.assert_array_equal(np.asarray(k.flags) & FLAGS_FAILED, np.asarray(xla[0].flags) & FLAGS_FAILED)
+    cold = QPSettings(iters=200, rho_updates=(50, 100), polish_rounds=1)
+    c0 = solve(*arrs, cold)
+    c1 = solve(*arrs, dataclasses.replace(cold, factor="pallas"))
+    s0 = np.maximum(1.0, np.abs(np.asarray(c0.x)).max(-1))
+    assert (np.abs(np.asarray(c1.x) - np.asarray(c0.x)).max(-1) / s0).max() < 1e-2
+    np.testing.assert_array_equal(np.asarray(c1.flags) & FLAGS_FAILED, np.asarray(c0.flags) & FLAGS_FAILED)
+
+
+def test_factor_kernel_selection_and_errors():
+    with pytest.raises(UsageError, match="QPSettings.factor='gpu'; allowed: xla, pallas, auto"):
+        QPSettings.warm(factor="gpu").validate()
+    arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
+    if jax.default_backend() != "gpu":                  # 'auto' off the GPU is XLA's factor, bit for bit
+        a = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, factor="auto"))
+        np.testing.assert_array_equal(np.asarray(a.x), np.asarray(solve(*arrs, XLA).x))
+    with jax.enable_x64(True):
+        with pytest.raises(UsageError, match="factor='pallas' needs float32"):
+            solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, factor="pallas"))
+
+
+@pytest.mark.parametrize("n,m", [(38, 42), (50, 58)])
+def test_factor_kernel_lowers_to_triton(n, m, monkeypatch):
+    """As test_fused_kernel_lowers_to_triton, for the factorisation kernel at the closed chain's
+    single-stance and both-feet sizes, under jax.vmap as the env calls the solver."""
+    from jax._src.pallas.triton import lowering as triton_lowering
+
+    orig = triton_lowering.lower_jaxpr_to_triton_module
+    verified = []
+
+    def lower_and_verify(*a, **k):
+        res = orig(*a, **k)
+        verified.append(res.module.operation.verify())
+        return res
+
+    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
+    st = QPSettings.warm(50, pallas_warps=2)
+
+    def one(P, q, xc, A, rv):
+        out = fused.factor_call(P[None], q[None], xc[None], A[None], rv[None], 1e-6, 1e6, st, interpret=False)
+        return [o[0] for o in out]
+
+    B = 3
+    shapes = [(B, n, n), (B, n), (B, n), (B, m, n), (B, m)]
+    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text
+    assert verified == [True]

@@ -482,3 +482,350 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
         **kw,
     )(*args)
     return zo[:, :m], yo[:, :m], ypo[:, :m], bo[:, :n]
+
+
+# ------------------------------------------------------------------------------------------
+# The factorisation as one kernel per QP (QPSettings.factor="pallas"): admm._factor's products
+# from the scaled P, A and ρ, in register tiles of 16×16.
+#
+# Why: at the controller's size (n 38, m 42, 16384 QPs, H100, session 10) the setup takes
+# 206 ns of the 267 ns solve, and of it XLA's K = P + Aᵀ diag(ρ) A, blocked Cholesky-inverse,
+# L⁻¹Aᵀ and S = Btᵀ Bt take 33 + 124 + 30 ns: dozens of small batched matmuls, each a launch
+# and an HBM round trip. The whole-solve kernel above (session 4-8) did these stages in one
+# program but on whole 64×64 tiles, so each of its 2·n serial Cholesky and substitution steps
+# extracted a column by a masked reduction over all 4096 entries (O(N²) per step for O(N)
+# work), which is why its setup alone ran at ~800 ns (H200, session 7).
+#
+# Here the matrices are held as Python lists of 16×16 tiles (the block of a static index is a
+# free choice of a different register value, not a masked extraction): ⌈38/16⌉ = 3 block rows,
+# so K's lower half is 6 tiles. The serial steps run only inside the 3 diagonal tiles (16 steps
+# on 256 entries each); everything else is 16×16×16 products (jnp.dot at HIGHEST precision:
+# IEEE float32 FMAs, no TF32). The algebra is admm.chol_inv_blocked's (right-looking blocked
+# Cholesky with the blocked inverse X21 = −X22 L21 X11, L21 = K21 X11ᵀ), then Bt = L⁻¹Aᵀ and
+# S = Btᵀ Bt as matmuls, as triangular="blocked_chol" does; the conditioning guard (σ raised to
+# ‖K‖∞ / max_cond) and the failed-factor replacement are admm._factor's.
+#
+# Count (n 38 → 48, m 42 → 48, 16 = the tile): K 18 tile products, the block Cholesky and
+# inverse 14, Bt 18, S 18: 68 × 4096 = 0.28 M FMA per QP, plus 3 × 32 serial tile steps. Alone
+# (the XLA loop's and the ρ updates' path) it writes S, L⁻¹Aᵀ, L⁻¹ at whole tiles (48 here);
+# with the loop kernel, factor_loop_call below keeps them on chip.
+
+_T = 16     # factor kernel tile (Triton's jnp.dot needs each dimension >= 16)
+
+
+def _nblocks(k: int) -> int:
+    return -(-int(k) // _T)
+
+
+def _factor_tiles(P_ref, A_ref, rv_ref, q_ref, xc_ref, *, n, m, sigma, max_cond):
+    """admm._factor inside a kernel, on 16×16 tiles: returns dicts of tiles S[r, s] (all r, s),
+    Bt[i, r], X[i, j] (j <= i; X = L⁻¹, zero past n), lists of 16-vectors b, c, and σ, bad."""
+    T = _T
+    nb, mb = _nblocks(n), _nblocks(m)
+    f32 = jnp.float32
+    sl = lambda i: slice(i * T, (i + 1) * T)                  # noqa: E731
+    iT = jax.lax.broadcasted_iota(jnp.int32, (T,), 0)
+    rT = jax.lax.broadcasted_iota(jnp.int32, (T, T), 0)
+    cT = jax.lax.broadcasted_iota(jnp.int32, (T, T), 1)
+    eye = (rT == cT).astype(f32)
+    zero_t = (rT < 0).astype(f32)          # traced zeros (Pallas-Triton: no constant selects)
+    zero_v = (iT < 0).astype(f32)
+    dot = lambda a, b: jnp.dot(a, b, precision=HIGHEST)       # noqa: E731
+    dot_nt = lambda a, b: jnp.dot(a, b.T, precision=HIGHEST)  # noqa: E731  a bᵀ
+    dot_tn = lambda a, b: jnp.dot(a.T, b, precision=HIGHEST)  # noqa: E731  aᵀ b
+
+    # --- K = P + Aᵀ diag(ρ) A, lower block triangle (admm._factor's K0) --------------------
+    A = [[A_ref[sl(r), sl(c)] for c in range(nb)] for r in range(mb)]
+    rv = [rv_ref[sl(r)] for r in range(mb)]
+    K = {}
+    for i in range(nb):
+        for j in range(i + 1):
+            acc = P_ref[sl(i), sl(j)]
+            for r in range(mb):
+                acc = acc + dot_tn(A[r][i] * rv[r][:, None], A[r][j])
+            K[i, j] = acc
+    # conditioning guard: σ = max(σ, ‖K0‖∞ / max_cond), the row sums over the whole symmetric K
+    kmax = None
+    for i in range(nb):
+        s = jnp.sum(jnp.abs(K[i, i]), axis=1)
+        for j in range(i):
+            s = s + jnp.sum(jnp.abs(K[i, j]), axis=1)
+        for j in range(i + 1, nb):
+            s = s + jnp.sum(jnp.abs(K[j, i]), axis=0)
+        kmax = jnp.max(s) if kmax is None else jnp.maximum(kmax, jnp.max(s))
+    sig = jnp.maximum(kmax / max_cond, float(sigma))
+    sig = jnp.where(_fin(sig), sig, float(sigma))
+    dK = []
+    for i in range(nb):
+        dK.append(jnp.sqrt(jnp.maximum(jnp.abs(jnp.sum(K[i, i] * eye, axis=1) + sig), sig)))
+        K[i, i] = K[i, i] + sig * eye        # padded columns: K = σ on the diagonal, 0 elsewhere
+
+    # --- one diagonal tile: Cholesky, then its inverse, by serial steps inside the tile -------
+    def tile_chol(Kd):
+        def step(j, c):
+            Kw, L = c
+            colj = jnp.sum(jnp.where(cT == j, Kw, 0.0), axis=1)
+            d = jnp.sum(jnp.where(iT == j, colj, 0.0))
+            lj = jnp.where(iT >= j, colj / jnp.sqrt(d), 0.0)
+            return Kw - lj[:, None] * lj[None, :], L + jnp.where(cT == j, lj[:, None], 0.0)
+        return jax.lax.fori_loop(0, T, step, (Kd, zero_t))[1]
+
+    def tile_inv(L):                       # forward substitution: row i of X = L⁻¹
+        def step(i, X):
+            Li = jnp.sum(jnp.where(rT == i, L, 0.0), axis=0)
+            dii = jnp.sum(jnp.where(iT == i, Li, 0.0))
+            Lm = jnp.where(iT < i, Li, 0.0)
+            row = ((iT == i).astype(f32) - jnp.sum(X * Lm[:, None], axis=0)) / dii
+            return jnp.where(rT == i, row[None, :], X)
+        return jax.lax.fori_loop(0, T, step, zero_t)
+
+    # --- right-looking blocked Cholesky with the blocked inverse (admm.chol_inv_blocked) -----
+    Lo, X = {}, {}
+    for c in range(nb):
+        X[c, c] = tile_inv(tile_chol(K[c, c]))
+        for i in range(c + 1, nb):
+            Lo[i, c] = dot_nt(K[i, c], X[c, c])              # L_ic = K_ic L_cc⁻ᵀ
+        for i in range(c + 1, nb):
+            for j in range(c + 1, i + 1):
+                K[i, j] = K[i, j] - dot_nt(Lo[i, c], Lo[j, c])
+    for i in range(1, nb):
+        for j in range(i):
+            acc = dot(Lo[i, j], X[j, j])
+            for k in range(j + 1, i):
+                acc = acc + dot(Lo[i, k], X[k, j])
+            X[i, j] = -dot(X[i, i], acc)                     # X_ij = −X_ii Σ_k L_ik X_kj
+    fin = None
+    for v in X.values():
+        fv = _allf(_fin(v))
+        fin = fv if fin is None else fin & fv
+    bad = ~fin
+    # failed factor: L⁻¹ = diag(1/dK) (admm._factor); padded rows and columns of L⁻¹: 0
+    for (i, j), v in list(X.items()):
+        if i == j:
+            v = jnp.where(bad, eye / dK[i][None, :], v)
+            v = jnp.where((i * T + rT < n) & (j * T + cT < n), v, 0.0)
+        else:
+            v = jnp.where(bad, zero_t, v)
+        X[i, j] = v
+
+    # --- Bt = L⁻¹Aᵀ, S = Btᵀ Bt, b = L⁻¹(q − σ x_c), c = −Btᵀ b ------------------------------
+    Bt = {(i, r): None for i in range(nb) for r in range(mb)}
+    for i in range(nb):
+        for r in range(mb):
+            acc = dot_nt(X[i, 0], A[r][0])
+            for k in range(1, i + 1):
+                acc = acc + dot_nt(X[i, k], A[r][k])
+            Bt[i, r] = acc
+    S = {}
+    for r in range(mb):
+        for s in range(r + 1):
+            acc = dot_tn(Bt[0, r], Bt[0, s])
+            for i in range(1, nb):
+                acc = acc + dot_tn(Bt[i, r], Bt[i, s])
+            S[r, s] = acc
+    v = [q_ref[sl(k)] - sig * xc_ref[sl(k)] for k in range(nb)]
+    b = []
+    for i in range(nb):
+        acc = jnp.sum(X[i, 0] * v[0][None, :], axis=1)
+        for k in range(1, i + 1):
+            acc = acc + jnp.sum(X[i, k] * v[k][None, :], axis=1)
+        b.append(acc)
+    cv = []
+    for r in range(mb):
+        acc = jnp.sum(Bt[0, r] * b[0][:, None], axis=0)
+        for i in range(1, nb):
+            acc = acc + jnp.sum(Bt[i, r] * b[i][:, None], axis=0)
+        cv.append(-acc)
+    for r in range(mb):
+        for s in range(r + 1, mb):
+            S[r, s] = S[s, r].T
+    return S, Bt, X, b, cv, sig, bad
+
+
+def _factor_kernel(P_ref, A_ref, rv_ref, q_ref, xc_ref, S_ref, Bt_ref, X_ref, b_ref, c_ref, st_ref, *,
+                   n, m, sigma, max_cond):
+    T = _T
+    nb, mb = _nblocks(n), _nblocks(m)
+    f32 = jnp.float32
+    sl = lambda i: slice(i * T, (i + 1) * T)                  # noqa: E731
+    iT = jax.lax.broadcasted_iota(jnp.int32, (T,), 0)
+    zero_t = (jax.lax.broadcasted_iota(jnp.int32, (T, T), 0) < 0).astype(f32)
+    zero_v = (iT < 0).astype(f32)
+    S, Bt, X, b, cv, sig, bad = _factor_tiles(P_ref, A_ref, rv_ref, q_ref, xc_ref, n=n, m=m, sigma=sigma,
+                                              max_cond=max_cond)
+
+    # --- write, at the tile sizes (zeros past n, m) ------------------------------------------
+    for i in range(nb):
+        for j in range(nb):
+            X_ref[sl(i), sl(j)] = X[i, j] if j <= i else zero_t
+        for r in range(mb):
+            Bt_ref[sl(i), sl(r)] = Bt[i, r]
+        b_ref[sl(i)] = b[i]
+    for r in range(mb):
+        for s in range(mb):
+            S_ref[sl(r), sl(s)] = S[r, s]
+        c_ref[sl(r)] = cv[r]
+    iS = jax.lax.broadcasted_iota(jnp.int32, (_NSTAT,), 0)
+    st = (iS < 0).astype(f32)
+    st = jnp.where(iS == 0, sig, st)
+    st_ref[...] = jnp.where(iS == 1, bad.astype(f32), st)
+
+
+def factor_call(Ps, qs, xc, As, rho_vec, sigma, max_cond, settings, interpret=None):
+    """admm._factor on a kernel: the scaled P (B,n,n), q (B,n), proximal centre x_c (B,n), A (B,m,n),
+    ρ per row (B,m). Returns (S, Bt, Linv, b, cvec) padded to whole 16-tiles, nT = 16⌈n/16⌉ and
+    mT = 16⌈m/16⌉: (B,mT,mT), (B,nT,mT), (B,nT,nT), (B,nT), (B,mT), zeros past n, m; σ (B,) and the
+    failed-factor flag (B,) bool. Float32. `interpret` None: compiled on a GPU, Pallas' interpreter
+    elsewhere."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = qs.shape
+    m = rho_vec.shape[-1]
+    nT, mT = _nblocks(n) * _T, _nblocks(m) * _T
+    f32 = jnp.float32
+    args = (_pad(Ps, (nT, nT)), _pad(As, (mT, nT)), _pad(rho_vec, (mT,), 1.0), _pad(qs, (nT,)), _pad(xc, (nT,)))
+    interpret, vec, mat, kw = _program_specs(settings, interpret)
+    kernel = functools.partial(_factor_kernel, n=n, m=m, sigma=float(sigma), max_cond=float(max_cond))
+    S, Bt, X, b, c, st = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, mT, mT), f32), jax.ShapeDtypeStruct((Bn, nT, mT), f32),
+                   jax.ShapeDtypeStruct((Bn, nT, nT), f32), jax.ShapeDtypeStruct((Bn, nT), f32),
+                   jax.ShapeDtypeStruct((Bn, mT), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
+        grid=(Bn,),
+        in_specs=[mat(nT, nT), mat(mT, nT), vec(mT), vec(nT), vec(nT)],
+        out_specs=(mat(mT, mT), mat(nT, mT), mat(nT, nT), vec(nT), vec(mT), vec(_NSTAT)),
+        interpret=interpret,
+        name="mjx_loco_qp_factor",
+        **kw,
+    )(*args)
+    return S, Bt, X, b, c, st[:, 0], st[:, 1] > 0.5
+
+
+# ------------------------------------------------------------------------------------------
+# Factorisation and iterations as ONE kernel per QP (QPSettings.factor and .loop both "pallas",
+# no ρ update): _factor_tiles, then the paired iteration of _segments on the same 16×16 tiles,
+# then x̃ = L⁻ᵀ(L⁻¹Aᵀ w − b). Why: the two kernels apart write S, L⁻¹Aᵀ, L⁻¹ (3 × 16 kB at the
+# loop kernel's 64-padding) and read them back, ~96 kB per QP of HBM traffic (~30 ns at 3 TB/s)
+# for products that fit in one program's registers (24 tiles of 16×16 at n 38, m 42: 96 floats
+# per thread at 2 warps). The iterations also run on 48-wide tiles, not 64: 2304 entries of S
+# per matvec instead of 4096.
+
+def _tsum(terms):
+    """Sum of a non-empty sequence of arrays (no Python 0 start: no constant operand in the kernel)."""
+    return functools.reduce(lambda a, b: a + b, terms)
+
+
+def _tile_segments(S, Bt, X, qs, sig, rv, ls, us, z, y, iters, prox_every, alpha, nb, mb, b, cv):
+    """_segments (matvec="symmetric": S w over rows, then Sᵀ w over columns) on tiles: S[r, s],
+    Bt[i, r], X[i, j] (j <= i) dicts, vectors as lists of 16-vectors. Returns z, y, y_prev, b."""
+    def mv(w):        # (S w)[r], reduced over each tile's columns
+        return [_tsum(jnp.sum(S[r, s] * w[s][None, :], axis=1) for s in range(mb)) for r in range(mb)]
+
+    def mtv(w):       # (Sᵀ w)[s], reduced over each tile's rows (= S w: S is symmetric)
+        return [_tsum(jnp.sum(S[r, s] * w[r][:, None], axis=0) for r in range(mb)) for s in range(mb)]
+
+    inv_rho = [1.0 / r for r in rv]
+
+    def step(c, matvec):
+        z, y, _yp, b, cv = c
+        zt = matvec([rv[k] * z[k] - y[k] for k in range(mb)])
+        zn, yn = [], []
+        for k in range(mb):
+            v = alpha * (zt[k] + cv[k]) + (1.0 - alpha) * z[k]
+            zk = jnp.minimum(jnp.maximum(v + inv_rho[k] * y[k], ls[k]), us[k])
+            zn.append(zk)
+            yn.append(y[k] + rv[k] * (v - zk))
+        return zn, yn, y, b, cv
+
+    pair = lambda _, c: step(step(c, mv), mtv)                       # noqa: E731
+
+    def run(k, c):
+        if k // 2:
+            c = jax.lax.fori_loop(0, k // 2, pair, c)
+        return step(c, mv) if k % 2 else c
+
+    def refresh(c):
+        z, y, yp, b, _ = c
+        xc = _tile_x(Bt, X, [rv[k] * z[k] - y[k] for k in range(mb)], b, nb, mb)
+        v = [qs[k] - sig * xc[k] for k in range(nb)]
+        b = [_tsum(jnp.sum(X[i, j] * v[j][None, :], axis=1) for j in range(i + 1)) for i in range(nb)]
+        cv = [-_tsum(jnp.sum(Bt[i, r] * b[i][:, None], axis=0) for i in range(nb)) for r in range(mb)]
+        return z, y, yp, b, cv
+
+    carry = (z, y, y, b, cv)
+    seg = prox_every if prox_every > 0 else max(iters, 1)
+    first = min(seg, iters)
+    n_full, rest = divmod(iters - first, seg)
+    if first:
+        carry = run(first, carry)
+    if n_full:
+        carry = jax.lax.fori_loop(0, n_full, lambda _, c: run(seg, refresh(c)), carry)
+    if rest:
+        carry = run(rest, refresh(carry))
+    z, y, y_prev, b, _ = carry
+    return z, y, y_prev, b
+
+
+def _tile_x(Bt, X, w, b, nb, mb):
+    """x̃ = L⁻ᵀ (L⁻¹Aᵀ w − b) on tiles (admm._x_from_w)."""
+    u = [_tsum(jnp.sum(Bt[i, r] * w[r][None, :], axis=1) for r in range(mb)) - b[i] for i in range(nb)]
+    return [_tsum(jnp.sum(X[i, j] * u[i][:, None], axis=0) for i in range(j, nb)) for j in range(nb)]
+
+
+def _factor_loop_kernel(P_ref, A_ref, rv_ref, q_ref, xc_ref, z_ref, y_ref, l_ref, u_ref,
+                        xo_ref, zo_ref, yo_ref, ypo_ref, st_ref, *, n, m, sigma, max_cond, iters, prox_every,
+                        alpha):
+    T = _T
+    nb, mb = _nblocks(n), _nblocks(m)
+    sl = lambda i: slice(i * T, (i + 1) * T)                  # noqa: E731
+    S, Bt, X, b, cv, sig, bad = _factor_tiles(P_ref, A_ref, rv_ref, q_ref, xc_ref, n=n, m=m, sigma=sigma,
+                                              max_cond=max_cond)
+    vec = lambda ref, k: [ref[sl(i)] for i in range(k)]       # noqa: E731
+    rv, ls, us = vec(rv_ref, mb), vec(l_ref, mb), vec(u_ref, mb)
+    qs = vec(q_ref, nb)
+    z, y, y_prev, b = _tile_segments(S, Bt, X, qs, sig, rv, ls, us, vec(z_ref, mb), vec(y_ref, mb), iters,
+                                     prox_every, alpha, nb, mb, b, cv)
+    xs = _tile_x(Bt, X, [rv[k] * z[k] - y[k] for k in range(mb)], b, nb, mb)
+    for i in range(nb):
+        xo_ref[sl(i)] = xs[i]
+    for k in range(mb):
+        zo_ref[sl(k)] = z[k]
+        yo_ref[sl(k)] = y[k]
+        ypo_ref[sl(k)] = y_prev[k]
+    iS = jax.lax.broadcasted_iota(jnp.int32, (_NSTAT,), 0)
+    st = (iS < 0).astype(jnp.float32)
+    st = jnp.where(iS == 0, sig, st)
+    st_ref[...] = jnp.where(iS == 1, bad.astype(jnp.float32), st)
+
+
+def factor_loop_call(Ps, qs, xc, As, rho_vec, ls, us, z, y, sigma, max_cond, settings, interpret=None):
+    """admm._factor, `settings.iters` iterations (proximal refresh every `prox_every`, no ρ update,
+    the paired S w / Sᵀ w form) and the final x̃, as one kernel per QP, on flat float32 batches of
+    the scaled problem: P (B,n,n), q (B,n), x_c (B,n), A (B,m,n), ρ per row, l, u, z, y (B,m).
+    Returns x̃ (B,n), z, y, y_prev (B,m), σ (B,), the failed-factor flag (B,) bool."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = qs.shape
+    m = rho_vec.shape[-1]
+    nT, mT = _nblocks(n) * _T, _nblocks(m) * _T
+    f32 = jnp.float32
+    big = float(settings.inf_bound)
+    args = (_pad(Ps, (nT, nT)), _pad(As, (mT, nT)), _pad(rho_vec, (mT,), 1.0), _pad(qs, (nT,)), _pad(xc, (nT,)),
+            _pad(z, (mT,)), _pad(y, (mT,)), _pad(ls, (mT,), -big), _pad(us, (mT,), big))
+    interpret, vec, mat, kw = _program_specs(settings, interpret)
+    kernel = functools.partial(_factor_loop_kernel, n=n, m=m, sigma=float(sigma), max_cond=float(max_cond),
+                               iters=int(settings.iters), prox_every=int(settings.prox_every),
+                               alpha=float(settings.alpha))
+    x, zo, yo, ypo, st = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, nT), f32), jax.ShapeDtypeStruct((Bn, mT), f32),
+                   jax.ShapeDtypeStruct((Bn, mT), f32), jax.ShapeDtypeStruct((Bn, mT), f32),
+                   jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
+        grid=(Bn,),
+        in_specs=[mat(nT, nT), mat(mT, nT)] + [vec(mT), vec(nT), vec(nT)] + [vec(mT)] * 4,
+        out_specs=(vec(nT), vec(mT), vec(mT), vec(mT), vec(_NSTAT)),
+        interpret=interpret,
+        name="mjx_loco_qp_factor_loop",
+        **kw,
+    )(*args)
+    return x[:, :n], zo[:, :m], yo[:, :m], ypo[:, :m], st[:, 0], st[:, 1] > 0.5
