@@ -418,3 +418,22 @@ def test_factor_kernel_lowers_to_triton(n, m, monkeypatch):
     text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text
     assert verified == [True]
+
+
+@pytest.mark.parametrize("n,m,prox_every", [(20, 30, 7), (33, 70, 10)])
+def test_one_kernel_matches_xla_on_random_qps(n, m, prox_every):
+    """factor="pallas" with loop="pallas" (one kernel: factorisation, paired iterations, x̃) on
+    random QPs, with odd segments (prox_every 7 of 30 iterations: the unpaired step) and m = 70
+    (5 tiles): as close to the float64 solve as XLA's float32 program, same flags."""
+    arrs = _random_qps(np.random.default_rng(n + 2), 5, n, m)
+    st = QPSettings.warm(ITERS, prox_every=prox_every, max_cond=1e6)
+    with jax.enable_x64(True):
+        x64 = np.asarray(solve(*(np.asarray(a, np.float64) for a in arrs), st).x)
+    scale = np.maximum(1.0, np.abs(x64).max(-1))
+    x = solve(*_f32(arrs), st)
+    k = solve(*_f32(arrs), dataclasses.replace(st, factor="pallas", loop="pallas"))
+    e_x = np.abs(np.asarray(x.x) - x64).max(-1) / scale
+    e_k = np.abs(np.asarray(k.x) - x64).max(-1) / scale
+    assert e_k.max() <= 3 * e_x.max() + 1e-5, (e_k, e_x)
+    np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(x.flags))
+    np.testing.assert_allclose(np.asarray(k.prim_res), np.asarray(x.prim_res), rtol=0.05, atol=1e-5)
