@@ -391,10 +391,8 @@ def test_factor_kernel_selection_and_errors():
             solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, factor="pallas"))
 
 
-@pytest.mark.parametrize("n,m", [(38, 42), (50, 58)])
-def test_factor_kernel_lowers_to_triton(n, m, monkeypatch):
-    """As test_fused_kernel_lowers_to_triton, for the factorisation kernel at the closed chain's
-    single-stance and both-feet sizes, under jax.vmap as the env calls the solver."""
+def _lower_and_verify(monkeypatch, one, shapes):
+    """Lower `jax.vmap(one)` for CUDA on this host and verify each Triton module it makes."""
     from jax._src.pallas.triton import lowering as triton_lowering
 
     orig = triton_lowering.lower_jaxpr_to_triton_module
@@ -402,23 +400,36 @@ def test_factor_kernel_lowers_to_triton(n, m, monkeypatch):
 
     def lower_and_verify(*a, **k):
         res = orig(*a, **k)
-        verified.append(res.module.operation.verify())
+        verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
         return res
 
     monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
-    st = QPSettings.warm(50, pallas_warps=2)
-
-    def one(P, q, xc, A, rv):
-        out = fused.factor_call(P[None], q[None], xc[None], A[None], rv[None], 1e-6, 1e6, st, interpret=False)
-        return [o[0] for o in out]
-
-    B = 3
-    shapes = [(B, n, n), (B, n), (B, n), (B, m, n), (B, m)]
     args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
     text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text
-    assert verified == [True]
+    return verified
 
+
+@pytest.mark.parametrize("n,m", [(38, 42), (50, 58)])
+def test_factor_kernels_lower_to_triton(n, m, monkeypatch):
+    """As test_fused_kernel_lowers_to_triton, for the factorisation kernel and the factor +
+    iterations kernel at the closed chain's single-stance and both-feet sizes, under jax.vmap as
+    the env calls the solver."""
+    st = QPSettings.warm(50, pallas_warps=2, loop="pallas", matvec="symmetric")
+    B = 3
+
+    def fac(P, q, xc, A, rv):
+        out = fused.factor_call(P[None], q[None], xc[None], A[None], rv[None], 1e-6, 1e6, st, interpret=False)
+        return [o[0] for o in out]
+
+    def both(P, q, xc, A, rv, l, u, z, y):
+        out = fused.factor_loop_call(P[None], q[None], xc[None], A[None], rv[None], l[None], u[None], z[None],
+                                     y[None], 1e-6, 1e6, st, interpret=False)
+        return [o[0] for o in out]
+
+    shapes = [(B, n, n), (B, n), (B, n), (B, m, n), (B, m)]
+    assert _lower_and_verify(monkeypatch, fac, shapes) == [True]
+    assert _lower_and_verify(monkeypatch, both, shapes + [(B, m)] * 4) == [True]
 
 @pytest.mark.parametrize("n,m,prox_every", [(20, 30, 7), (33, 70, 10)])
 def test_one_kernel_matches_xla_on_random_qps(n, m, prox_every):

@@ -114,6 +114,21 @@ def _kmtv(Mat, v):           # in a kernel: Mat^T @ v (contract the first axis)
     return jnp.sum(Mat * v[:, None], axis=0)
 
 
+def _schedule(run, refresh, carry, iters, prox_every):
+    """admm._solve_flat's segment schedule inside a kernel: `iters` iterations (`run(k, carry)`)
+    in segments of `prox_every`, each later segment after `refresh(carry)`."""
+    seg = prox_every if prox_every > 0 else max(iters, 1)
+    first = min(seg, iters)
+    n_full, rest = divmod(iters - first, seg)
+    if first:
+        carry = run(first, carry)
+    if n_full:
+        carry = jax.lax.fori_loop(0, n_full, lambda _, c: run(seg, refresh(c)), carry)
+    if rest:
+        carry = run(rest, refresh(carry))
+    return carry
+
+
 def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha, sym=False):
     """Inside a kernel: `iters` condensed ADMM iterations (admm._admm_loop's body) in segments of
     `prox_every`, each later segment after a proximal-centre refresh (admm._solve_flat's prox:
@@ -157,16 +172,7 @@ def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, al
         return z, y, yp, b, -mtv(Btv, b)
 
     carry = (z, y, y, b, -mtv(get(Bt), b))
-    seg = prox_every if prox_every > 0 else max(iters, 1)
-    first = min(seg, iters)
-    n_full, rest = divmod(iters - first, seg)
-    if first:
-        carry = run(first, carry)
-    if n_full:
-        carry = jax.lax.fori_loop(0, n_full, lambda _, c: run(seg, refresh(c)), carry)
-    if rest:
-        carry = run(rest, refresh(carry))
-    z, y, y_prev, b, _ = carry
+    z, y, y_prev, b, _ = _schedule(run, refresh, carry, iters, prox_every)
     return z, y, y_prev, b
 
 
@@ -753,16 +759,7 @@ def _tile_segments(S, Bt, X, qs, sig, rv, ls, us, z, y, iters, prox_every, alpha
         return z, y, yp, b, cv
 
     carry = (z, y, y, b, cv)
-    seg = prox_every if prox_every > 0 else max(iters, 1)
-    first = min(seg, iters)
-    n_full, rest = divmod(iters - first, seg)
-    if first:
-        carry = run(first, carry)
-    if n_full:
-        carry = jax.lax.fori_loop(0, n_full, lambda _, c: run(seg, refresh(c)), carry)
-    if rest:
-        carry = run(rest, refresh(carry))
-    z, y, y_prev, b, _ = carry
+    z, y, y_prev, b, _ = _schedule(run, refresh, carry, iters, prox_every)
     return z, y, y_prev, b
 
 
