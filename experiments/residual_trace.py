@@ -153,7 +153,7 @@ def run_trace(envs: int, steps: int, family: str, env_cfg: E.EnvConfig, seed: in
             "qp_iters": env_cfg.qp.iters, "qp_tick_iters": env_cfg.qp_tick.iters,
             "qp_ruiz": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
             "qp_triangular": env_cfg.qp.triangular, "qp_loop": env_cfg.qp.loop,
-            "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec,
+            "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec, "qp_factor": env_cfg.qp.factor,
             "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode,
             "normal_rows": env_cfg.tsid.normal_rows,
             "backend": jax.default_backend(), "stats": stats}

@@ -80,7 +80,7 @@ from mjx_loco import terrain as T
 from mjx_loco.control import trajectories as traj
 from mjx_loco.control import tsid as tsid_lib
 from mjx_loco.qp import QPSettings
-from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, MATVECS as QP_MATVECS, TRIANGULAR as QP_TRIANGULAR
+from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, FACTORS as QP_FACTORS, MATVECS as QP_MATVECS, TRIANGULAR as QP_TRIANGULAR
 from mjx_loco.common import UsageError, check, choice
 
 TERM_NAMES = ("vx", "vy", "swx", "swy", "swz", "swh", "swf", "a")   # eq. (9), in the order of w
@@ -184,13 +184,13 @@ class EnvConfig:
                 tick_iters: Optional[int] = None, ruiz: Optional[int] = None,
                 warm_scaling: Optional[bool] = None, triangular: Optional[str] = None,
                 loop: Optional[str] = None, warps: Optional[int] = None,
-                matvec: Optional[str] = None) -> "EnvConfig":
+                matvec: Optional[str] = None, factor: Optional[str] = None) -> "EnvConfig":
         """A copy with the per-ms solve's settings changed; the tick solve (`qp_tick`) follows
         `qp` in everything but its iteration count and equilibration (tsid.tick_qp_settings).
         tick_iters = 0 drops the separate tick solve (that ms then uses `qp`). ruiz / warm_scaling /
-        triangular / loop / warps / matvec set QPSettings.scaling / .warm_scaling / .triangular /
-        .loop / .pallas_warps (Triton warps per program of the QP kernels) / .matvec. One-line
-        UsageError on bad values."""
+        triangular / loop / warps / matvec / factor set QPSettings.scaling / .warm_scaling /
+        .triangular / .loop / .pallas_warps (Triton warps per program of the QP kernels) / .matvec /
+        .factor. One-line UsageError on bad values."""
         check(iters is None or (isinstance(iters, int) and iters >= 0), f"qp iters {iters!r} must be an int >= 0")
         check(tick_iters is None or (isinstance(tick_iters, int) and tick_iters >= 0),
               f"qp tick iters {tick_iters!r} must be an int >= 0 (0 = as every ms)")
@@ -201,7 +201,7 @@ class EnvConfig:
         qp = self.qp
         sc = {k: v for k, v in (("iters", iters), ("scaling", ruiz), ("warm_scaling", warm_scaling),
                                 ("triangular", triangular), ("loop", loop), ("pallas_warps", warps),
-                                ("matvec", matvec))
+                                ("matvec", matvec), ("factor", factor))
               if v is not None}
         if sc:
             qp = dataclasses.replace(qp, **sc).validate()
@@ -869,6 +869,9 @@ def add_qp_cli(p) -> None:
                    help="Triton warps per program of the QP kernels (QPSettings.pallas_warps: 1, 2, 4, 8, 16 or 32)")
     p.add_argument("--qp-matvec", default=None, choices=QP_MATVECS,
                    help="QPSettings.matvec (speed only; symmetric: the loop kernel's paired S w / Sᵀ w form)")
+    p.add_argument("--qp-factor", default=None, choices=QP_FACTORS,
+                   help="the factorisation as XLA ops or one Pallas kernel per QP (QPSettings.factor; with "
+                        "--qp-loop pallas/auto on a GPU one kernel does both; default xla)")
 
 
 def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
@@ -877,7 +880,7 @@ def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
           f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
     cfg = cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
                       ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
-                      loop=args.qp_loop, warps=args.qp_warps, matvec=args.qp_matvec)
+                      loop=args.qp_loop, warps=args.qp_warps, matvec=args.qp_matvec, factor=args.qp_factor)
     if args.single_stance is not None:
         cfg = cfg.with_tsid(single_stance=args.single_stance)
     return cfg

@@ -246,7 +246,8 @@ def _summary(cfg: WalkConfig, env_cfg: EnvConfig, planner_cfg: PlannerConfig, pa
                    "normal_rows": env_cfg.tsid.normal_rows, "single_stance": env_cfg.tsid.single_stance,
                    "qp_ruiz_iters": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
                    "qp_triangular": env_cfg.qp.triangular, "qp_loop": env_cfg.qp.loop,
-                   "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec},
+                   "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec,
+                   "qp_factor": env_cfg.qp.factor},
            "steps": cfg.steps, "complete": complete, "families": {}}
     for i, f in enumerate(REPORT_FAMILIES):
         if f not in cfg.families:
