@@ -162,14 +162,8 @@ def test_backend_selection_and_errors():
             solve(*(np.asarray(a, np.float64) for a in arrs), PAL)
 
 
-@pytest.mark.parametrize("n,m", [(42, 58), (50, 66)])
-def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
-    """Lower the compiled (non-interpreted) kernel for CUDA on this host and verify the Triton
-    module (MLIR's verifier): this runs Pallas' Triton lowering rules, which the interpreter does
-    not. Both traps this catches were first seen on an H200 (jax 0.11.2): a negated constant
-    (lowering error) and a select between two constants typed as i1 (the GPU's Triton parser
-    rejected the module); the interpreter tests passed with both. The open- and closed-chain
-    TSID sizes, under jax.vmap as the env calls it."""
+def _lower_and_verify(monkeypatch, one, shapes):
+    """Lower `jax.vmap(one)` for CUDA on this host and verify each Triton module it makes."""
     from jax._src.pallas.triton import lowering as triton_lowering
 
     orig = triton_lowering.lower_jaxpr_to_triton_module
@@ -181,6 +175,20 @@ def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
         return res
 
     monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
+    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text
+    return verified
+
+
+@pytest.mark.parametrize("n,m", [(42, 58), (50, 66)])
+def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
+    """Lower the compiled (non-interpreted) kernel for CUDA on this host and verify the Triton
+    module (MLIR's verifier): this runs Pallas' Triton lowering rules, which the interpreter does
+    not. Both traps this catches were first seen on an H200 (jax 0.11.2): a negated constant
+    (lowering error) and a select between two constants typed as i1 (the GPU's Triton parser
+    rejected the module); the interpreter tests passed with both. The open- and closed-chain
+    TSID sizes, under jax.vmap as the env calls it."""
     st = QPSettings.warm(50, backend="pallas")
 
     def one(P, q, A, l, u, wx, wz, wy, rho):
@@ -189,10 +197,7 @@ def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
 
     B = 3
     shapes = [(B, n, n), (B, n), (B, m, n), (B, m), (B, m), (B, n), (B, m), (B, m), (B,)]
-    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
-    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text
-    assert verified == [True]
+    assert _lower_and_verify(monkeypatch, one, shapes) == [True]
 
 
 # --- QPSettings.loop="pallas": XLA's setup, the iterations as one kernel per QP ---------------
@@ -257,17 +262,6 @@ def test_loop_kernel_lowers_to_triton(n, m, matvec, monkeypatch):
     """As test_fused_kernel_lowers_to_triton, for the loop kernel at the open- and closed-chain
     sizes (no normal rows; the last the closed chain's single-stance QP), under jax.vmap as the
     env calls the solver."""
-    from jax._src.pallas.triton import lowering as triton_lowering
-
-    orig = triton_lowering.lower_jaxpr_to_triton_module
-    verified = []
-
-    def lower_and_verify(*a, **k):
-        res = orig(*a, **k)
-        verified.append(res.module.operation.verify())
-        return res
-
-    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
     st = QPSettings.warm(50, loop="pallas", matvec=matvec)
 
     def one(S, Bt, Li, qs, b, z, y, rv, ls, us, sig):
@@ -277,10 +271,7 @@ def test_loop_kernel_lowers_to_triton(n, m, matvec, monkeypatch):
 
     B = 3
     shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
-    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
-    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text
-    assert verified == [True]
+    assert _lower_and_verify(monkeypatch, one, shapes) == [True]
 
 
 # --- QPSettings.factor="pallas": K, L⁻¹, L⁻¹Aᵀ, S as one kernel per QP (fused.factor_call) ------
@@ -389,25 +380,6 @@ def test_factor_kernel_selection_and_errors():
     with jax.enable_x64(True):
         with pytest.raises(UsageError, match="factor='pallas' needs float32"):
             solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, factor="pallas"))
-
-
-def _lower_and_verify(monkeypatch, one, shapes):
-    """Lower `jax.vmap(one)` for CUDA on this host and verify each Triton module it makes."""
-    from jax._src.pallas.triton import lowering as triton_lowering
-
-    orig = triton_lowering.lower_jaxpr_to_triton_module
-    verified = []
-
-    def lower_and_verify(*a, **k):
-        res = orig(*a, **k)
-        verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
-        return res
-
-    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
-    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
-    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text
-    return verified
 
 
 @pytest.mark.parametrize("n,m", [(38, 42), (50, 58)])
