@@ -220,19 +220,24 @@ def test_loop_kernel_matches_xla_loop(n, m, kw):
     assert np.asarray(b.z).shape == (5, m) and np.isfinite(np.asarray(b.y)).all()
 
 
+def _controller_ms(n_qps):
+    """One closed-loop ms of the controller: its closed-chain QPs (float32) with q perturbed by
+    1 %, and a warm start (solution, ρ, scaling) from 200 iterations on the unperturbed ones."""
+    from mjx_loco.qp import controller_qps
+    arrs = _f32(controller_qps.controller_batch(n_qps, seed=3, closed_chain=True).arrays)
+    sol = solve(*arrs, QPSettings.warm(200))
+    warm = QPWarmStart(x=sol.x, z=sol.z, y=sol.y, rho=sol.rho, scale_d=sol.scale_d, scale_e=sol.scale_e,
+                       scale_c=sol.scale_c)
+    q = arrs[1] * (1 + 0.01 * np.random.default_rng(2).normal(size=arrs[1].shape)).astype(np.float32)
+    return (arrs[0], q) + tuple(arrs[2:]), warm
+
+
 def test_loop_kernel_with_the_controllers_settings():
     """The controller's setting (one Ruiz step from the warm start's scaling, 50 iterations, two
     proximal segments) on its own closed-chain QPs, warm-started from a perturbed solution: the
     loop kernel gives XLA's solution and the same scaling out."""
     from mjx_loco.control.tsid import controller_qp_settings
-    from mjx_loco.qp import controller_qps
-    b = controller_qps.controller_batch(6, seed=3, closed_chain=True)
-    arrs = _f32(b.arrays)
-    sol = solve(*arrs, QPSettings.warm(200))
-    warm = QPWarmStart(x=sol.x, z=sol.z, y=sol.y, rho=sol.rho, scale_d=sol.scale_d, scale_e=sol.scale_e,
-                       scale_c=sol.scale_c)
-    q = arrs[1] * (1 + 0.01 * np.random.default_rng(2).normal(size=arrs[1].shape)).astype(np.float32)
-    arrs = (arrs[0], q) + tuple(arrs[2:])
+    arrs, warm = _controller_ms(6)
     st = controller_qp_settings()
     a = solve(*arrs, st, warm=warm)
     k = solve(*arrs, dataclasses.replace(st, loop="pallas").validate(), warm=warm)
@@ -340,14 +345,7 @@ def test_solve_with_factor_kernel_controller_qps():
     with the same flags; the cold default with its ρ updates (a refactorisation inside lax.cond)
     runs through it too."""
     from mjx_loco.control.tsid import controller_qp_settings
-    from mjx_loco.qp import controller_qps
-    bt = controller_qps.controller_batch(8, seed=3, closed_chain=True)
-    arrs = _f32(bt.arrays)
-    sol = solve(*arrs, QPSettings.warm(200))
-    warm = QPWarmStart(x=sol.x, z=sol.z, y=sol.y, rho=sol.rho, scale_d=sol.scale_d, scale_e=sol.scale_e,
-                       scale_c=sol.scale_c)
-    q = arrs[1] * (1 + 0.01 * np.random.default_rng(2).normal(size=arrs[1].shape)).astype(np.float32)
-    arrs = (arrs[0], q) + tuple(arrs[2:])
+    arrs, warm = _controller_ms(8)
     st = dataclasses.replace(controller_qp_settings(), max_cond=1e6)
     with jax.enable_x64(True):
         w64 = QPWarmStart(*(np.asarray(v, np.float64) for v in (warm.x, warm.z, warm.y, warm.rho, warm.scale_d,

@@ -535,7 +535,6 @@ def _factor_tiles(P_ref, A_ref, rv_ref, q_ref, xc_ref, *, n, m, sigma, max_cond)
     cT = jax.lax.broadcasted_iota(jnp.int32, (T, T), 1)
     eye = (rT == cT).astype(f32)
     zero_t = (rT < 0).astype(f32)          # traced zeros (Pallas-Triton: no constant selects)
-    zero_v = (iT < 0).astype(f32)
     dot = lambda a, b: jnp.dot(a, b, precision=HIGHEST)       # noqa: E731
     dot_nt = lambda a, b: jnp.dot(a, b.T, precision=HIGHEST)  # noqa: E731  a bᵀ
     dot_tn = lambda a, b: jnp.dot(a.T, b, precision=HIGHEST)  # noqa: E731  aᵀ b
@@ -615,7 +614,7 @@ def _factor_tiles(P_ref, A_ref, rv_ref, q_ref, xc_ref, *, n, m, sigma, max_cond)
         X[i, j] = v
 
     # --- Bt = L⁻¹Aᵀ, S = Btᵀ Bt, b = L⁻¹(q − σ x_c), c = −Btᵀ b ------------------------------
-    Bt = {(i, r): None for i in range(nb) for r in range(mb)}
+    Bt = {}
     for i in range(nb):
         for r in range(mb):
             acc = dot_nt(X[i, 0], A[r][0])
@@ -654,9 +653,7 @@ def _factor_kernel(P_ref, A_ref, rv_ref, q_ref, xc_ref, S_ref, Bt_ref, X_ref, b_
     nb, mb = _nblocks(n), _nblocks(m)
     f32 = jnp.float32
     sl = lambda i: slice(i * T, (i + 1) * T)                  # noqa: E731
-    iT = jax.lax.broadcasted_iota(jnp.int32, (T,), 0)
     zero_t = (jax.lax.broadcasted_iota(jnp.int32, (T, T), 0) < 0).astype(f32)
-    zero_v = (iT < 0).astype(f32)
     S, Bt, X, b, cv, sig, bad = _factor_tiles(P_ref, A_ref, rv_ref, q_ref, xc_ref, n=n, m=m, sigma=sigma,
                                               max_cond=max_cond)
 
