@@ -1,0 +1,27 @@
+"""Test-session setup shared by every test module.
+
+Why a compilation cache: most of the suite's time on a 2-core machine is XLA compiling. JAX's
+persistent cache is keyed on the lowered program, the jax/jaxlib version and the compile
+options, so a hit is the same executable. It is set through environment variables, before jax
+is imported, so that the subprocesses the CLI tests start use it too.
+
+What it buys (README "Tests"): a rerun of the suite, or of the CLI tests, recompiles little.
+A clean clone (CI) gains nothing measurable: one program lowered twice in one process gets
+different private function names (seen on the env step: `clip_501` against `clip_530`), so
+the second lowering misses.
+
+The cache lives in .pytest_cache/jax-compile (removed by `make clean`); set MJX_LOCO_TEST_JAX_CACHE
+to another folder, or to an empty string to turn it off.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+
+_default = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compile"
+_cache = os.environ.get("MJX_LOCO_TEST_JAX_CACHE", str(_default))
+if _cache:
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)
+    # cache every program: the default 1 s floor would skip the many small ones that add up
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
