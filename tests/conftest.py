@@ -5,7 +5,8 @@ persistent cache is keyed on the lowered program, the jax/jaxlib version and the
 options, so a hit is the same executable. It is set through environment variables, before jax
 is imported, so that the subprocesses the CLI tests start use it too.
 
-What it buys (README "Tests"): a rerun of the suite, or of the CLI tests, recompiles little.
+What it buys (README "Tests"): a rerun finds the programs compiled (the CLI tests ran 3x faster
+with a warm cache).
 A clean clone (CI) gains nothing measurable: one program lowered twice in one process gets
 different private function names (seen on the env step: `clip_501` against `clip_530`), so
 the second lowering misses.

@@ -160,7 +160,8 @@ class QPSettings:
     # does the factorisation, the iterations (always in the paired S w / Sᵀ w form) and x̃
     # (fused.factor_loop_call). "auto": pallas on a GPU for float32, else xla. Same algebra,
     # results equal up to float32 rounding (tests/test_qp_fused.py). Slower than XLA's factor on
-    # an H100 (BENCHMARKS.md, "The setup in 16×16 register tiles"), so nothing defaults to it.
+    # an H100 (BENCHMARKS.md, "The factor kernel and the one-kernel solve, timed"), so nothing
+    # defaults to it.
     factor: str = "xla"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
