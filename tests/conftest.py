@@ -11,8 +11,9 @@ A clean clone (CI) gains nothing measurable: one program lowered twice in one pr
 different private function names (seen on the env step: `clip_501` against `clip_530`), so
 the second lowering misses.
 
-The cache lives in .pytest_cache/jax-compile (removed by `make clean`); set MJX_LOCO_TEST_JAX_CACHE
-to another folder, or to an empty string to turn it off.
+Opt-in: set MJX_LOCO_TEST_JAX_CACHE=1 for .pytest_cache/jax-compile (removed by `make clean`),
+or to a folder. Off by default, because a full clean run with it (caching every program, 35 min
+20 s) was not shown to be faster than one without it (25-27 min on the same, loaded machine).
 """
 from __future__ import annotations
 
@@ -20,7 +21,9 @@ import os
 import pathlib
 
 _default = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compile"
-_cache = os.environ.get("MJX_LOCO_TEST_JAX_CACHE", str(_default))
+_cache = os.environ.get("MJX_LOCO_TEST_JAX_CACHE", "")
+if _cache == "1":
+    _cache = str(_default)
 if _cache:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)
     # cache every program: the default 1 s floor would skip the many small ones that add up
