@@ -12,8 +12,9 @@ different private function names (seen on the env step: `clip_501` against `clip
 the second lowering misses.
 
 Opt-in: set MJX_LOCO_TEST_JAX_CACHE=1 for .pytest_cache/jax-compile (removed by `make clean`),
-or to a folder. Off by default, because a full clean run with it (caching every program, 35 min
-20 s) was not shown to be faster than one without it (25-27 min on the same, loaded machine).
+or to a folder. Off by default, because full runs from an empty cache were not shown to be faster: about
+27 min without it, 24 min 58 s with it plus LLVM opt level 0, 35 min 20 s with it alone, on
+one 2-core machine whose speed varied.
 """
 from __future__ import annotations
 
