@@ -92,7 +92,8 @@ class TracingController(E.TSIDController):
                 vals[name] = jnp.max(r[o:o + rows])
             o += rows
         vals["all"] = m["qp/prim_res"]
-        tick = jnp.asarray(settings is not None)
+        # the env passes its tick settings as E.TickSolve (first = the policy tick's ms)
+        tick = settings.first if isinstance(settings, E.TickSolve) else jnp.asarray(settings is not None)
         td = (refs.stance != stance_prev) & ~tick
         part = {"tick": tick, "touchdown": td, "rest": ~tick & ~td}
         for p, sel in part.items():
@@ -153,7 +154,7 @@ def run_trace(envs: int, steps: int, family: str, env_cfg: E.EnvConfig, seed: in
             "qp_iters": env_cfg.qp.iters, "qp_tick_iters": env_cfg.qp_tick.iters,
             "qp_ruiz": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
             "qp_triangular": env_cfg.qp.triangular, "qp_loop": env_cfg.qp.loop,
-            "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec, "qp_factor": env_cfg.qp.factor,
+            "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec,
             "closed_chain": env_cfg.closed_chain, "contact_mode": env_cfg.tsid.contact_mode,
             "normal_rows": env_cfg.tsid.normal_rows,
             "backend": jax.default_backend(), "stats": stats}

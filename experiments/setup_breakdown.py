@@ -29,12 +29,10 @@ straight from K by a recursive blocked Cholesky, so no library Cholesky runs
 in the whole warm solve and at the controller's setting (`..._blocked_chol` rows), with its
 accuracy ‖L⁻¹KL⁻ᵀ − I‖∞ next to the library Cholesky + trsm's.
 
-Since session 11 it times the factorisation kernel (QPSettings.factor="pallas", qp/fused.py
-factor_call: K, L⁻¹, L⁻¹Aᵀ, S in 16×16 register tiles) alone at 1, 2 and 4 warps
-(`factor_kernel_wK`, against form_K + alt_chol_inv_blocked_and_LinvAt_from_K + form_S), and the
-controller's setting with the factorisation and the iterations in one kernel per QP
-(fused.factor_loop_call, `controller_setting_*_one_kernel_wK`), and with the factor kernel and
-XLA's loop (`..._factor_kernel_xla_loop`), with its accuracy next to the others'.
+Sessions 11-13 also timed a factorisation kernel (`factor_kernel_wK`) and a one-kernel
+factor+iterations solve (`controller_setting_*_one_kernel_wK`, `..._factor_kernel_xla_loop`);
+those rows were removed with the kernels in session 14 (results kept in BENCHMARKS.md, "The
+factor kernel and the one-kernel solve, timed", and docs/bench/h100-s13/; code at commit cf4c826).
 """
 from __future__ import annotations
 
@@ -156,23 +154,6 @@ def main(argv=None):
                                            pallas_warps=2), warm=w).x)
     ctrl_1 = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, iters=1, triangular="blocked_chol"), warm=w).x)
-    # session 11: the factorisation as one kernel per QP (QPSettings.factor="pallas", qp/fused.py
-    # factor_call: K, L⁻¹, L⁻¹Aᵀ, S, b, c from the scaled P, A, ρ in 16×16 register tiles), alone at
-    # 1, 2 and 4 warps (its XLA counterpart: form_K + alt_chol_inv_blocked_and_LinvAt_from_K +
-    # form_S), and the controller's setting with it at --iters and at 1 iteration
-    xc0 = jnp.zeros((B, n), jnp.float32)
-    fk = {w: jax.jit(lambda P, q, xc, A, r, w=w: fused.factor_call(
-        P, q, xc, A, r, 1e-6, 1e30, dataclasses.replace(st, pallas_warps=w))[:5]) for w in (1, 2, 4)}
-    # factor and loop both on kernels: one kernel per QP does both (fused.factor_loop_call)
-    ctrl_fk = dataclasses.replace(ctrl, loop="pallas", triangular="blocked_chol", matvec="symmetric",
-                                  pallas_warps=2, factor="pallas")
-    for w in (1, 2, 4):
-        ctrl_fns[f"one_kernel_w{w}"] = jax.jit(lambda P, q, A, l, u, wm, w=w: admm.solve(
-            P, q, A, l, u, dataclasses.replace(ctrl_fk, pallas_warps=w), warm=wm).x)
-    ctrl_fns["factor_kernel_xla_loop"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
-        P, q, A, l, u, dataclasses.replace(ctrl_fk, loop="xla"), warm=w).x)
-    ctrl_fk_1 = jax.jit(lambda P, q, A, l, u, w: admm.solve(
-        P, q, A, l, u, dataclasses.replace(ctrl_fk, iters=1), warm=w).x)
 
     rows = {}
     ruiz_old = jax.jit(lambda P, q, A: ruiz_rewriting(P, q, A, 10)[:3])
@@ -188,9 +169,7 @@ def main(argv=None):
                              for (k, t) in whole),
                            *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
                              for lp, fn in ctrl_fns.items()),
-                           ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev)),
-                           ("controller_setting_1_one_kernel_w2", ctrl_fk_1, (P, q, A, lo, hi, prev)),
-                           *((f"factor_kernel_w{w}", fn, (Ps, qs, xc0, As, rho_vec)) for w, fn in fk.items())):
+                           ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev))):
         if a.only and not any(k.strip() and k.strip() in name for k in a.only.split(",")):
             continue
         med, first = timed(fn, *args, reps=a.reps)
@@ -210,12 +189,6 @@ def main(argv=None):
            "max_abs_diff_LinvAt_chol_blocked": float(jnp.max(jnp.abs(Bt_c - W[..., :m]))),
            "max_abs_diff_LinvAt": float(jnp.max(jnp.abs(Bt_b - W[..., :m]))),
            "max_abs_LinvAt": float(jnp.max(jnp.abs(W[..., :m])))}
-    # the factor kernel's products against the library Cholesky + trsm's (same K, σ = 1e-6)
-    S_k, Bt_k, X_k = fk[2](Ps, qs, xc0, As, rho_vec)[:3]
-    acc["factor_kernel_LinvKLinvT_minus_I"] = float(jnp.max(jnp.abs(jnp.einsum(
-        "bij,bjk,blk->bil", X_k[:, :n, :n], K, X_k[:, :n, :n], precision=HIGHEST) - eye)))
-    acc["max_abs_diff_LinvAt_factor_kernel"] = float(jnp.max(jnp.abs(Bt_k[:, :n, :m] - W[..., :m])))
-    acc["max_abs_diff_S_factor_kernel"] = float(jnp.max(jnp.abs(S_k[:, :m, :m] - S)))
     acc["max_abs_S"] = float(jnp.max(jnp.abs(S)))
     print(json.dumps(acc))
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": B, "n": n, "m": m,

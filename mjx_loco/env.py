@@ -64,7 +64,8 @@ qpos/qvel directly.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional
+import functools
+from typing import Callable, NamedTuple, Optional
 
 import flax.struct
 import jax
@@ -80,7 +81,7 @@ from mjx_loco import terrain as T
 from mjx_loco.control import trajectories as traj
 from mjx_loco.control import tsid as tsid_lib
 from mjx_loco.qp import QPSettings
-from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, FACTORS as QP_FACTORS, MATVECS as QP_MATVECS, TRIANGULAR as QP_TRIANGULAR
+from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, MATVECS as QP_MATVECS, TRIANGULAR as QP_TRIANGULAR
 from mjx_loco.common import UsageError, check, choice
 
 TERM_NAMES = ("vx", "vy", "swx", "swy", "swz", "swh", "swf", "a")   # eq. (9), in the order of w
@@ -184,13 +185,13 @@ class EnvConfig:
                 tick_iters: Optional[int] = None, ruiz: Optional[int] = None,
                 warm_scaling: Optional[bool] = None, triangular: Optional[str] = None,
                 loop: Optional[str] = None, warps: Optional[int] = None,
-                matvec: Optional[str] = None, factor: Optional[str] = None) -> "EnvConfig":
+                matvec: Optional[str] = None) -> "EnvConfig":
         """A copy with the per-ms solve's settings changed; the tick solve (`qp_tick`) follows
         `qp` in everything but its iteration count and equilibration (tsid.tick_qp_settings).
         tick_iters = 0 drops the separate tick solve (that ms then uses `qp`). ruiz / warm_scaling /
-        triangular / loop / warps / matvec / factor set QPSettings.scaling / .warm_scaling /
-        .triangular / .loop / .pallas_warps (Triton warps per program of the QP kernels) / .matvec /
-        .factor. One-line UsageError on bad values."""
+        triangular / loop / warps / matvec set QPSettings.scaling / .warm_scaling /
+        .triangular / .loop / .pallas_warps (Triton warps per program of the QP kernels) / .matvec.
+        One-line UsageError on bad values."""
         check(iters is None or (isinstance(iters, int) and iters >= 0), f"qp iters {iters!r} must be an int >= 0")
         check(tick_iters is None or (isinstance(tick_iters, int) and tick_iters >= 0),
               f"qp tick iters {tick_iters!r} must be an int >= 0 (0 = as every ms)")
@@ -201,7 +202,7 @@ class EnvConfig:
         qp = self.qp
         sc = {k: v for k, v in (("iters", iters), ("scaling", ruiz), ("warm_scaling", warm_scaling),
                                 ("triangular", triangular), ("loop", loop), ("pallas_warps", warps),
-                                ("matvec", matvec), ("factor", factor))
+                                ("matvec", matvec))
               if v is not None}
         if sc:
             qp = dataclasses.replace(qp, **sc).validate()
@@ -381,6 +382,14 @@ class PDController:
         return jnp.clip(tau, -self.lim, self.lim), cstate, {}
 
 
+class TickSolve(NamedTuple):
+    """The controller's `settings` argument inside LocoEnv.step when EnvConfig.qp_tick is set:
+    solve with `settings` where `first` (a traced bool: the first ms of the policy step), else
+    with the per-ms settings."""
+    settings: QPSettings
+    first: jax.Array
+
+
 class TSIDController:
     """The TSID of III-E (mjx_loco.control.tsid) in the env's controller slot; cstate = the last QP
     solution (the warm start of the next millisecond)."""
@@ -404,8 +413,22 @@ class TSIDController:
 
     def _solve(self, mx, d, refs, warm, settings):
         stance = jax.nn.one_hot(refs.stance, 2)
+        solve = self.solve_fn
+        if isinstance(settings, TickSolve):
+            solve, settings = self._tick_solve(settings), None
         return tsid_lib.tsid_step(self.tm, self.tcfg, mx, d, self.refs(refs), stance, warm=warm,
-                                  qp_settings=settings, solve_fn=self.solve_fn)
+                                  qp_settings=settings, solve_fn=solve)
+
+    def _tick_solve(self, ts: TickSolve) -> Callable:
+        """The policy tick's settings on the first ms, `self.qp` on the others, chosen by a lax.cond
+        around the QP solve only (LocoEnv.step says why)."""
+        base = self.solve_fn if self.solve_fn is not None else tsid_lib._default_solve()
+        per_ms = self.qp
+
+        def solve(P, q, A, l, u, warm=None, settings=None):
+            return lax.cond(ts.first, lambda *a: base(*a, warm=warm, settings=ts.settings),
+                            lambda *a: base(*a, warm=warm, settings=per_ms), P, q, A, l, u)
+        return solve
 
     def init(self, mx, d, refs=None):
         return self._solve(mx, d, refs, None, self.qp_reset)[1]
@@ -530,6 +553,17 @@ class LocoEnv:
     def clip_action(self, a: jax.Array) -> jax.Array:
         return jnp.clip(a, self._act_lo, self._act_hi)
 
+    @functools.cached_property
+    def batched_reset_on_terrain(self) -> Callable:
+        """jax.jit(jax.vmap(self.reset_on_terrain)), made once per env: callers that share an env
+        (the walk demo and a test session, say) share its compiled programs, one per batch size."""
+        return jax.jit(jax.vmap(self.reset_on_terrain))
+
+    @functools.cached_property
+    def batched_step(self) -> Callable:
+        """jax.jit(jax.vmap(self.step)), made once per env (see batched_reset_on_terrain)."""
+        return jax.jit(jax.vmap(self.step))
+
     def model_for(self, heights: jax.Array):
         """This env's MJX model: the shared model with the terrain's heights as hfield data."""
         return self.mx.replace(hfield_data=T.to_hfield_data(heights, self.tcfg))
@@ -565,13 +599,27 @@ class LocoEnv:
         yaw = cfg.init_yaw_std * jax.random.normal(k[4], ())
         q = q.at[3:7].set(jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]))
         qd = cfg.init_qvel_std * jax.random.normal(k[5], (self.m.nv,))
-        d = mjx.make_data(mx).replace(qpos=q, qvel=jnp.zeros(self.m.nv))
-        d = mjx.kinematics(mx, d)
-        centres = d.geom_xpos[self._contacts.sphere_geoms]            # (8, 3)
-        ground = hmap.sample_points(heights, self.tcfg, centres[:, :2])
-        gap = jnp.min(centres[:, 2] - self._sphere_r - ground)
-        q = q.at[2].add(-gap)
-        d = mjx.forward(mx, d.replace(qpos=q, qvel=qd))
+        # Two passes of the position stage in a loop: the first finds the gap under the feet at the
+        # drawn pose, the second runs at the shifted pose and is kept. One fwd_position in the
+        # program instead of kinematics + mjx.forward: the jitted reset took 42 s against 52 s to
+        # lower, compile and run on the CPU (6 envs, jax 0.10.2; compiled alone, kinematics took 7 s,
+        # forward 23.5 s, fwd_position + fwd_velocity 18.6 s). The state is the same (qpos, qvel and
+        # site positions equal; the cold QP's x within 6e-5 of its scale, float rounding on an
+        # ill-conditioned QP). Nothing reads the acceleration stage's outputs from a reset state: the
+        # controller needs positions and velocities (tsid.controlled_step), and mjx.step starts
+        # with its own forward pass.
+        def place(_, carry):
+            q, _d = carry
+            dd = mjx.fwd_position(mx, d.replace(qpos=q))
+            centres = dd.geom_xpos[self._contacts.sphere_geoms]        # (8, 3)
+            ground = hmap.sample_points(heights, self.tcfg, centres[:, :2])
+            gap = jnp.min(centres[:, 2] - self._sphere_r - ground)
+            return q.at[2].add(-gap), dd
+
+        d = mjx.make_data(mx).replace(qpos=q, qvel=qd)
+        (_, d) = lax.fori_loop(0, 2, place, (q, d))
+        q = d.qpos
+        d = mjx.fwd_velocity(mx, d)
 
         stance = (jax.random.bernoulli(k[6]).astype(jnp.int32) if cfg.random_first_stance
                   else jnp.zeros((), jnp.int32))
@@ -610,10 +658,13 @@ class LocoEnv:
         command = info["command"]
         base_vel_ref = jnp.concatenate([command + a[4:6], jnp.zeros(1)])   # heading frame = world (yaw 0)
 
-        def substep(carry, _, settings=None):
+        tick = cfg.qp_tick if cfg.controller == "tsid" else None
+
+        def substep(carry, first):
             d, g, cst, acc = carry
             refs = self._references(g, base_vel_ref)
-            d, (cst, cinfo) = tsid_lib.controlled_step(mx, d, lambda dd: self._control(mx, dd, refs, cst, settings))
+            d, (cst, cinfo) = tsid_lib.controlled_step(
+                mx, d, lambda dd: self._control(mx, dd, refs, cst, None if tick is None else TickSolve(tick, first)))
             forces = self._contacts.foot_forces(d)                    # (2, 3) world, N
             f_sw = forces[1 - g.stance]
             g, touched = self._advance_gait(d, g, forces)
@@ -626,11 +677,13 @@ class LocoEnv:
             return (d, g, cst, acc), None
 
         acc0 = {"swing_force_sq": jnp.zeros(()), "touchdowns": jnp.zeros(()), **self.controller.metrics0()}
-        carry, n_scan = (d0, gait, info["ctrl"], acc0), cfg.n_substeps
-        if cfg.qp_tick is not None and cfg.controller == "tsid":
-            carry, _ = substep(carry, None, cfg.qp_tick)
-            n_scan -= 1
-        (d, gait, cstate, acc), _ = lax.scan(substep, carry, None, length=n_scan)
+        # The tick solve (EnvConfig.qp_tick) runs on the first ms only. It is a lax.cond on the scan
+        # index around the QP solve alone, not a peeled first substep: peeling copied the whole
+        # physics + TSID body into the program. The step's XLA compile on the CPU (B = 8, jax 0.10.2,
+        # /tmp timing script of session 14): 38 s without a tick solve, 55 s peeled, 43 s with the
+        # cond. The index is not batched under vmap, so the cond stays a branch (one per ms).
+        first = jnp.arange(cfg.n_substeps) == 0
+        (d, gait, cstate, acc), _ = lax.scan(substep, (d0, gait, info["ctrl"], acc0), first)
         n = float(cfg.n_substeps)
 
         info["gait"], info["ctrl"] = gait, cstate
@@ -869,9 +922,6 @@ def add_qp_cli(p) -> None:
                    help="Triton warps per program of the QP kernels (QPSettings.pallas_warps: 1, 2, 4, 8, 16 or 32)")
     p.add_argument("--qp-matvec", default=None, choices=QP_MATVECS,
                    help="QPSettings.matvec (speed only; symmetric: the loop kernel's paired S w / Sᵀ w form)")
-    p.add_argument("--qp-factor", default=None, choices=QP_FACTORS,
-                   help="the factorisation as XLA ops or one Pallas kernel per QP (QPSettings.factor; with "
-                        "--qp-loop pallas/auto on a GPU one kernel does both; default xla)")
 
 
 def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
@@ -880,7 +930,7 @@ def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
           f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
     cfg = cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
                       ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
-                      loop=args.qp_loop, warps=args.qp_warps, matvec=args.qp_matvec, factor=args.qp_factor)
+                      loop=args.qp_loop, warps=args.qp_warps, matvec=args.qp_matvec)
     if args.single_stance is not None:
         cfg = cfg.with_tsid(single_stance=args.single_stance)
     return cfg

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import time
 from pathlib import Path
 from typing import Sequence
@@ -41,7 +40,7 @@ class WalkConfig:
     flat_envs: int = 1024          # the issue's target: >= 1000 envs on flat ground
     envs_per_family: int = 256
     steps: int = 300               # policy steps (9 s at 33 Hz)
-    chunk: int = 30                # policy steps per jitted call (progress granularity)
+    chunk: int = 30                # policy steps between walk.json rewrites (progress granularity)
     speed: float = 0.5             # commanded forward speed, m/s (paper IV-C evaluates 0.5 m/s)
     families: tuple = REPORT_FAMILIES
     seed: int = 0
@@ -117,19 +116,44 @@ def validate(cfg: WalkConfig) -> WalkConfig:
     return cfg
 
 
+def walk_env_config(cfg: WalkConfig, env_cfg: EnvConfig = EnvConfig(),
+                    planner_cfg: PlannerConfig = PlannerConfig()) -> EnvConfig:
+    """The env run_walk builds from `env_cfg`: the command fixed at cfg.speed forward, episodes at
+    least cfg.steps long, and the raw height map observed for the perceptive planner (none else)."""
+    return replace_config(env_cfg, {"vx_range": (cfg.speed, cfg.speed), "vy_range": (0.0, 0.0),
+                                    "terrain_obs": "map" if planner_cfg.perceptive else "none",
+                                    "episode_length": max(env_cfg.episode_length, cfg.steps)})
+
+
+def _check_env(env: LocoEnv, cfg: WalkConfig, planner_cfg: PlannerConfig) -> None:
+    """A prebuilt env for run_walk: the walk's command and horizon; any terrain observation (the blind
+    planner reads none of it), the map for the perceptive one (HeuristicPlanner checks that)."""
+    c = env.cfg
+    check(c.vx_range == (cfg.speed, cfg.speed) and c.vy_range == (0.0, 0.0),
+          f"the env's command ranges vx {c.vx_range} vy {c.vy_range} must be ({cfg.speed}, {cfg.speed}) and "
+          f"(0.0, 0.0) for a walk at {cfg.speed} m/s (see walk_env_config)")
+    check(c.episode_length >= cfg.steps, f"the env's episode_length {c.episode_length} is shorter than the walk's "
+          f"{cfg.steps} policy steps (see walk_env_config)")
+
+
 def run_walk(cfg: WalkConfig, env_cfg: EnvConfig = EnvConfig(), planner_cfg: PlannerConfig = PlannerConfig(),
-             log=print, out_path=None) -> dict:
+             log=print, out_path=None, env: LocoEnv | None = None) -> dict:
     """The walk demo as a library call; returns the walk.json dict (also written to `out_path`, if
     given, after every chunk, so a run that is cut off still leaves its numbers so far).
 
     Envs run in batches of `cfg.batch_envs` (all at once when 0), in the order of `cfg.families`
-    (flat first by default), every batch the same size so that reset and step compile once."""
+    (flat first by default), every batch the same size so that reset and step compile once.
+
+    env: a prebuilt env to run instead of LocoEnv(walk_env_config(cfg, env_cfg, planner_cfg)) (then
+    `env_cfg` is not used): its batched reset and step (LocoEnv.batched_*) are compiled once per
+    batch size for every caller that shares it. It must have the walk's command and horizon."""
     validate(cfg)
-    env_cfg = replace_config(env_cfg, {"vx_range": (cfg.speed, cfg.speed), "vy_range": (0.0, 0.0),
-                                       "terrain_obs": "map" if planner_cfg.perceptive else "none",
-                                       "episode_length": max(env_cfg.episode_length, cfg.steps)})
-    env = LocoEnv(env_cfg)
-    planner = HeuristicPlanner(env, planner_cfg)
+    if env is None:
+        env = LocoEnv(walk_env_config(cfg, env_cfg, planner_cfg))
+    else:
+        _check_env(env, cfg, planner_cfg)
+    env_cfg = env.cfg
+    planner = jax.jit(jax.vmap(HeuristicPlanner(env, planner_cfg)))
     batches = _batches(cfg)
     B = len(batches[0][0])
     steady_from = cfg.steps // 3
@@ -137,48 +161,52 @@ def run_walk(cfg: WalkConfig, env_cfg: EnvConfig = EnvConfig(), planner_cfg: Pla
         f"{len(batches)} batch(es) of {B}, {cfg.steps} policy steps, command {cfg.speed} m/s, "
         f"{'perceptive' if planner_cfg.perceptive else 'blind'} planner, backend {jax.default_backend()}")
 
-    @functools.partial(jax.jit, static_argnames=("flat_only",))
-    def reset(key, ids, flat_only):
+    @jax.jit
+    def terrains(key, ids):
+        h = T.generate_batch(jax.random.split(key, B), jnp.maximum(ids, 0), env.tcfg)
+        return jnp.where((ids < 0)[:, None, None], 0.0, h)
+
+    def reset(key, ids):
         kt, kr = jax.random.split(key)
-        if flat_only:    # no terrain generator to compile
-            h = jnp.zeros((B, env.tcfg.ny, env.tcfg.nx))
-        else:
-            h = T.generate_batch(jax.random.split(kt, B), jnp.maximum(ids, 0), env.tcfg)
-            h = jnp.where((ids < 0)[:, None, None], 0.0, h)
-        st = jax.vmap(env.reset_on_terrain)(jax.random.split(kr, B), h, ids)
+        # all flat: no terrain generator to compile
+        h = jnp.zeros((B, env.tcfg.ny, env.tcfg.nx)) if bool(np.all(ids < 0)) else terrains(kt, jnp.asarray(ids))
+        st = env.batched_reset_on_terrain(jax.random.split(kr, B), h, jnp.asarray(ids))
         x0 = st.data.qpos[:, 0]
         z = jnp.zeros(B)
         acc = _Acc(alive=jnp.ones(B, bool), fail_step=jnp.full(B, cfg.steps, jnp.int32), x0=x0, x_mid=x0, x=x0,
                    prim_mean=z, dual_mean=z, prim_max=z, dual_max=z, not_conv=z, touchdowns=z, n=z, nan=z)
         return st, acc
 
-    @functools.partial(jax.jit, static_argnames=("n",))
-    def chunk(st, acc, k0, n):
-        def body(carry, k):
-            st, acc = carry
-            st = jax.vmap(env.step)(st, jax.vmap(planner)(st.obs))
-            m = st.metrics
-            live = acc.alive
-            term = m["terminated"] > 0
-            lf = live.astype(jnp.float32)
-            x = st.data.qpos[:, 0]
-            acc = _Acc(
-                alive=live & ~term,
-                fail_step=jnp.where(live & term, k + 1, acc.fail_step),
-                x0=acc.x0,
-                x_mid=jnp.where(k + 1 == steady_from, x, acc.x_mid),
-                x=jnp.where(live & ~term, x, acc.x),
-                prim_mean=acc.prim_mean + lf * m["qp/prim_res"],
-                dual_mean=acc.dual_mean + lf * m["qp/dual_res"],
-                prim_max=jnp.where(live, jnp.maximum(acc.prim_max, m["qp/prim_res_max"]), acc.prim_max),
-                dual_max=jnp.where(live, jnp.maximum(acc.dual_max, m["qp/dual_res_max"]), acc.dual_max),
-                not_conv=acc.not_conv + lf * m["qp/not_converged"],
-                touchdowns=acc.touchdowns + lf * m["touchdowns"],
-                n=acc.n + lf,
-                nan=acc.nan + lf * m["nan_terminations"])
-            return (st, acc), None
+    @jax.jit
+    def accumulate(acc, st, k):
+        """Fold policy step k's (0-based) metrics of the batch into the walk's statistics."""
+        m = st.metrics
+        live = acc.alive
+        term = m["terminated"] > 0
+        lf = live.astype(jnp.float32)
+        x = st.data.qpos[:, 0]
+        return _Acc(
+            alive=live & ~term,
+            fail_step=jnp.where(live & term, k + 1, acc.fail_step),
+            x0=acc.x0,
+            x_mid=jnp.where(k + 1 == steady_from, x, acc.x_mid),
+            x=jnp.where(live & ~term, x, acc.x),
+            prim_mean=acc.prim_mean + lf * m["qp/prim_res"],
+            dual_mean=acc.dual_mean + lf * m["qp/dual_res"],
+            prim_max=jnp.where(live, jnp.maximum(acc.prim_max, m["qp/prim_res_max"]), acc.prim_max),
+            dual_max=jnp.where(live, jnp.maximum(acc.dual_max, m["qp/dual_res_max"]), acc.dual_max),
+            not_conv=acc.not_conv + lf * m["qp/not_converged"],
+            touchdowns=acc.touchdowns + lf * m["touchdowns"],
+            n=acc.n + lf,
+            nan=acc.nan + lf * m["nan_terminations"])
 
-        (st, acc), _ = jax.lax.scan(body, (st, acc), k0 + jnp.arange(n))
+    def chunk(st, acc, k0, n):
+        # One dispatch of the env's batched step per policy step, not a lax.scan of n: the step is
+        # then the very program every other user of this env compiled (LocoEnv.batched_step). On a
+        # GPU a policy step of 1024 envs takes tens of ms, so the per-step dispatch is noise.
+        for k in range(k0, k0 + n):
+            st = env.batched_step(st, planner(st.obs))
+            acc = accumulate(acc, st, jnp.asarray(k, jnp.int32))
         return st, acc
 
     t0 = time.perf_counter()
@@ -190,15 +218,14 @@ def run_walk(cfg: WalkConfig, env_cfg: EnvConfig = EnvConfig(), planner_cfg: Pla
     t_first = None
     for bi, (labels, ids) in enumerate(batches):
         tb = time.perf_counter()
-        st, acc = reset(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), bi), jnp.asarray(ids),
-                        flat_only=bool(np.all(ids < 0)))
+        st, acc = reset(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), bi), ids)
         jax.block_until_ready(acc.x0)
         timing.setdefault("reset_compile_and_run_s", time.perf_counter() - tb)
         done = 0
         while done < cfg.steps:
             n = min(cfg.chunk, cfg.steps - done)
             tc = time.perf_counter()
-            st, acc = chunk(st, acc, jnp.asarray(done, jnp.int32), n)
+            st, acc = chunk(st, acc, done, n)
             jax.block_until_ready(acc.x)
             if t_first is None:
                 t_first = time.perf_counter() - tc
@@ -246,8 +273,7 @@ def _summary(cfg: WalkConfig, env_cfg: EnvConfig, planner_cfg: PlannerConfig, pa
                    "normal_rows": env_cfg.tsid.normal_rows, "single_stance": env_cfg.tsid.single_stance,
                    "qp_ruiz_iters": env_cfg.qp.scaling, "qp_warm_scaling": env_cfg.qp.warm_scaling,
                    "qp_triangular": env_cfg.qp.triangular, "qp_loop": env_cfg.qp.loop,
-                   "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec,
-                   "qp_factor": env_cfg.qp.factor},
+                   "qp_pallas_warps": env_cfg.qp.pallas_warps, "qp_matvec": env_cfg.qp.matvec},
            "steps": cfg.steps, "complete": complete, "families": {}}
     for i, f in enumerate(REPORT_FAMILIES):
         if f not in cfg.families:
@@ -317,7 +343,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--flat-envs", type=int, default=None)
     p.add_argument("--envs-per-family", type=int, default=None)
     p.add_argument("--batch-envs", type=int, default=None, help="envs per jitted batch (0 = all at once)")
-    p.add_argument("--chunk", type=int, default=None, help="policy steps per jitted call (walk.json is rewritten after each)")
+    p.add_argument("--chunk", type=int, default=None, help="policy steps between walk.json rewrites")
     p.add_argument("--time-budget", type=float, default=None,
                    help="stop after the chunk that crosses this many seconds (0 = none; full preset: 420)")
     p.add_argument("--families", default=None, help="comma-separated subset of " + ",".join(REPORT_FAMILIES))

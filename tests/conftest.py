@@ -30,3 +30,18 @@ if _cache:
     # cache every program: the default 1 s floor would skip the many small ones that add up
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+
+
+import pytest  # noqa: E402  (after the cache variables: jax must not be imported before them)
+
+# The env shared by tests/test_env.py and tests/test_walk.py: the raw height map observed (what
+# test_env checks), the command fixed at the walk test's 0.5 m/s. Both run 8 envs through its
+# batched reset and step (LocoEnv.batched_*), so the two programs compile once per session: each
+# is about 50 s of a 2-core CPU, the largest single cost of the suite.
+SHARED_SPEED = 0.5
+
+
+@pytest.fixture(scope="session")
+def shared_env():
+    from mjx_loco.env import EnvConfig, LocoEnv
+    return LocoEnv(EnvConfig(terrain_obs="map", vx_range=(SHARED_SPEED, SHARED_SPEED), vy_range=(0.0, 0.0)))

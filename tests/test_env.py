@@ -1,7 +1,8 @@
 """The batched env (paper III-A/B/C/F): families, per-env terrain, obs layout, reward, termination, NaN.
 
 One batch, compiled once per session: the five training families, two flat terrains 0.25 m apart
-and one flat env that gets an out-of-range action, all under the TSID, stepped a few policy steps.
+and one flat env that gets an out-of-range action, all under the TSID, stepped a few policy steps
+(the env and its batched programs are shared with tests/test_walk.py: tests/conftest.py).
 """
 import dataclasses
 
@@ -27,8 +28,8 @@ BIG_ACTION = np.array([10.0, -10.0, 10.0, 10.0, -10.0, 10.0], np.float32)
 
 
 @pytest.fixture(scope="module")
-def env():
-    return LocoEnv(EnvConfig(terrain_obs="map"))
+def env(shared_env):
+    return shared_env          # tests/conftest.py: the map-observing env, shared with test_walk.py
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +42,8 @@ def batch(env):
     fam = jnp.array([T.family_id(f) for f in FAMS] + [0, 0, 0], jnp.int32)
     heights = jnp.stack(hs)
     B = heights.shape[0]
-    reset = jax.jit(jax.vmap(env.reset_on_terrain))
-    step = jax.jit(jax.vmap(env.step))
+    assert B == 8      # = tests/test_walk.py's ENVS: the walk reuses these compiled programs
+    reset, step = env.batched_reset_on_terrain, env.batched_step
     planner = jax.jit(jax.vmap(HeuristicPlanner(env)))
     s0 = reset(jax.random.split(jax.random.PRNGKey(4), B), heights, fam)
     states, actions = [s0], []
@@ -210,43 +211,58 @@ def test_planner_steps_to_the_swing_side(env, batch):
     np.testing.assert_array_equal(np.sign(a[:, 1]), np.where(stance == 0, -1.0, 1.0))
 
 
-def test_random_reset_draws_families_and_terrains():
-    e = LocoEnv(EnvConfig(controller="pd", terrain_obs="none"))
-    s = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(0), 3))
+def test_random_reset_draws_families_and_terrains(env):
+    """What LocoEnv.reset does (sample_terrain, then reset_on_terrain on the other half of the
+    key): families from the training mix, a new terrain per env, and the feet resting on it. The
+    reset runs through the shared env's compiled batch of 8, so only the sampler compiles here."""
+    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    kt, kr = jax.vmap(jax.random.split, out_axes=1)(keys)
+    heights, fam = jax.jit(jax.vmap(env.sample_terrain))(kt)
+    s = env.batched_reset_on_terrain(kr, heights, fam)
     fams = np.asarray(s.info["family"])
-    assert set(fams.tolist()) <= {T.family_id(f) for f in FAMS}
+    assert set(fams.tolist()) <= {T.family_id(f) for f in FAMS} and len(set(fams.tolist())) >= 2
     h = np.asarray(s.info["heights"])
-    assert not np.array_equal(h[0], h[1]) and not np.array_equal(h[1], h[2])
-    assert s.obs.shape == (3, 21)
+    assert all(not np.array_equal(h[i], h[i + 1]) for i in range(len(h) - 1))
+    assert s.obs.shape == (8, env.obs_size)
     # feet rest on the terrain: the lowest foot sphere touches the ground under it
-    z = np.asarray(s.data.site_xpos[:, e.foot_sites, 2]).min(axis=1)
-    ground = np.asarray(jax.vmap(lambda hh, p: hmap.sample_points(hh, e.tcfg, p))(
-        s.info["heights"], s.data.site_xpos[:, e.foot_sites, :2])).min(axis=1)
-    assert np.all(z > ground - 0.05) and np.all(z < ground + 0.3)
+    z = np.asarray(s.data.site_xpos[:, env.foot_sites, 2]).min(axis=1)
+    ground = np.asarray(jax.vmap(lambda hh, p: hmap.sample_points(hh, env.tcfg, p))(
+        s.info["heights"], s.data.site_xpos[:, env.foot_sites, :2])).min(axis=1)
+    assert np.all(z > ground - 0.05) and np.all(z < ground + 0.3) and np.isfinite(np.asarray(s.obs)).all()
 
 
 def test_qp_tick_settings_used_on_the_first_ms_only(env, batch):
-    """EnvConfig.qp_tick: the first ms after a policy tick solves with its settings. The same
-    settings as `qp` give the same step as no tick solve (None) up to float rounding (so nothing
-    else changes); the default tick solve's settings (more iterations, and OSQP's full
-    equilibration: control.tsid.tick_qp_settings) with 300 iterations lower the policy step's mean
-    QP residual (qp/prim_res)."""
-    import dataclasses
+    """EnvConfig.qp_tick: the first ms after a policy tick solves with its settings (the default:
+    150 iterations and OSQP's full equilibration, control.tsid.tick_qp_settings), the other 29 with
+    `qp`. The fixture's env has the default; against the same env without the tick solve (None),
+    the step stays finite and the flat env's policy-step mean QP residual (qp/prim_res) drops.
+    The env's first step already ran the tick solve, so one more env compiles here."""
+    s0, a0, s_tick = batch["states"][1], batch["actions"][1], batch["states"][2]
+    e = LocoEnv(dataclasses.replace(env.cfg, qp_tick=None))
+    s_none = jax.jit(jax.vmap(e.step))(s0, a0)
+    assert np.isfinite(np.asarray(s_tick.data.qpos)).all() and np.isfinite(np.asarray(s_none.data.qpos)).all()
+    res = {k: float(v.metrics["qp/prim_res"][I_FLAT]) for k, v in (("tick", s_tick), ("none", s_none))}
+    assert res["tick"] < 0.8 * res["none"], res
+    # both are the same physics otherwise: the flat env ends where it did, up to the QP's accuracy
+    np.testing.assert_allclose(np.asarray(s_tick.data.qpos[I_FLAT]), np.asarray(s_none.data.qpos[I_FLAT]), atol=1e-2)
 
-    s0, a0 = batch["states"][1], batch["actions"][1]
-    flat = slice(len(FAMS), len(FAMS) + 1)
-    s0, a0 = jax.tree.map(lambda x: x[flat], s0), a0[flat]
-    out = {}
-    for name, tick in (("none", None), ("same", env.cfg.qp), ("more", dataclasses.replace(env.cfg.qp_tick, iters=300))):
-        e = LocoEnv(dataclasses.replace(env.cfg, qp_tick=tick))
-        out[name] = jax.jit(jax.vmap(e.step))(s0, a0)
-    res = {k: float(v.metrics["qp/prim_res"][0]) for k, v in out.items()}
-    # same settings: the same step up to float rounding (another compiled program)
-    np.testing.assert_allclose(np.asarray(out["same"].data.qpos), np.asarray(out["none"].data.qpos), atol=1e-5)
-    assert abs(res["same"] - res["none"]) < 0.05 * res["none"]
-    # more iterations on the first ms: finite, and the policy step's mean residual drops (seen: -40 %)
-    assert np.isfinite(np.asarray(out["more"].data.qpos)).all()
-    assert res["more"] < 0.8 * res["same"], res
+
+def test_tick_solve_routes_by_first_ms(env, batch):
+    """TickSolve(settings, first) in the controller: a lax.cond on `first` around the QP solve only
+    (LocoEnv.step), which runs the tick settings where first and `qp` elsewhere. Checked with a
+    recording solve (TSIDController.solve_fn) that returns the iteration budget it was given."""
+    from mjx_loco.env import TickSolve, TSIDController
+
+    c = TSIDController(env.cfg, env.m, env.info)
+    c.solve_fn = lambda P, q, A, l, u, warm=None, settings=None: warm.replace(
+        prim_res=jnp.full_like(warm.prim_res, settings.iters))
+    s = jax.tree.map(lambda x: x[I_FLAT], batch["states"][1])
+    mx = env.model_for(s.info["heights"])
+    refs = env._references(s.info["gait"], jnp.zeros(3))
+    run = jax.jit(lambda first: c(mx, s.data, refs, s.info["ctrl"], TickSolve(env.cfg.qp_tick, first))[1].prim_res)
+    assert env.cfg.qp_tick.iters != env.cfg.qp.iters
+    assert float(run(jnp.array(True))) == env.cfg.qp_tick.iters
+    assert float(run(jnp.array(False))) == env.cfg.qp.iters
 
 
 def test_with_qp_keeps_the_tick_solve_in_step():

@@ -488,12 +488,16 @@ def test_ill_conditioned_infeasible_qp_stays_bounded():
 
 def test_setup_breakdown_probe_runs(tmp_path):
     """experiments/setup_breakdown.py (the GPU probe of the warm solve's setup) runs end to end on
-    a tiny batch and its two triangular inverses agree."""
+    a tiny batch and its two triangular inverses agree. It times the rows checked below (--only):
+    each row is one more compile, and the loop-kernel rows (Pallas, interpreted here) are covered
+    by tests/test_qp_fused.py."""
     import json
     from experiments import setup_breakdown
 
     out = tmp_path / "s.json"
-    setup_breakdown.main(["--batch", "8", "--n", "10", "--m", "12", "--iters", "2", "--reps", "1", "--out", str(out)])
+    only = "ruiz_10,trsm_[At,I],whole_warm_2_blocked,alt_chol_inv,controller_setting_2_loop_xla_blocked_chol"
+    setup_breakdown.main(["--batch", "8", "--n", "10", "--m", "12", "--iters", "2", "--reps", "1", "--out", str(out),
+                          "--only", only])
     res = json.loads(out.read_text())
     assert {"ruiz_10", "ruiz_10_rewriting_loop", "trsm_[At,I]", "whole_warm_2_blocked",
             "alt_chol_inv_blocked_and_LinvAt_from_K", "controller_setting_2_loop_xla_blocked_chol"} <= set(res["rows"])

@@ -114,7 +114,9 @@ def test_mjx_step_matches_mujoco_c(closed):
         # the known difference, exactly: aref_C - aref_MJX = -(Jdot_1 - Jdot_2) qd on the connect rows
         d.qvel[:] = rng.normal(size=m.nv) * 0.3
         mujoco.mj_forward(m, d)
-        dx = jax.jit(mjx.forward)(mx, mjx.put_data(m, d))
+        # the step's forward pass leaves efc_aref of the state it started from (the same compiled
+        # step as above: a separate mjx.forward program costs ~20 s of CPU compile)
+        dx = step(mx, mjx.put_data(m, d))
         diff = d.efc_aref[:d.ne] - np.asarray(dx._impl.efc_aref)[:d.ne]
         jdq = []
         for e in range(m.neq):

@@ -27,15 +27,21 @@ class Setup:
         self.info = robot.robot_info(self.m)
         self.tm = T.make_tsid_model(self.m, self.info)
         self.mx = mjx.put_model(self.m)
-        mx, tm = self.mx, self.tm
+        # The MJX stages and the QP assembly are separate programs: every TSIDConfig variant below
+        # reuses the one compile of fwd_position + fwd_velocity (the costly part on the CPU).
+        self.prep = jax.jit(lambda dx: mjx.fwd_velocity(self.mx, mjx.fwd_position(self.mx, dx)))
+        self._builders = {}
 
-        @jax.jit
-        def build(dx, refs, stance):
-            dx = mjx.fwd_velocity(mx, mjx.fwd_position(mx, dx))
-            qp, aux = T.build_qp(tm, CFG, mx, dx, refs, stance)
-            return qp, aux, dx
+    def builder(self, cfg):
+        """(dx, refs, stance) -> (qp, aux) of build_qp under cfg, dx after the position and velocity stages."""
+        if cfg not in self._builders:
+            self._builders[cfg] = jax.jit(lambda dx, refs, stance: T.build_qp(self.tm, cfg, self.mx, dx, refs, stance))
+        return self._builders[cfg]
 
-        self.build = build
+    def build(self, dx, refs, stance):
+        dx = self.prep(dx)
+        qp, aux = self.builder(CFG)(dx, refs, stance)
+        return qp, aux, dx
 
     def random_state(self, seed):
         """A state near the crouch in floor contact; loops closed in position and velocity."""
@@ -307,11 +313,7 @@ def test_normal_rows_off_is_the_qp_without_f_max(setup):
     assert S.tm.rows(off) == S.tm.rows(base) - S.tm.n_points
 
     def builder(cfg):
-        @jax.jit
-        def build(dx, refs, stance):
-            dx = mjx.fwd_velocity(S.mx, mjx.fwd_position(S.mx, dx))
-            return T.build_qp(S.tm, cfg, S.mx, dx, refs, stance)
-        return build
+        return lambda dx, refs, stance: S.builder(cfg)(S.prep(dx), refs, stance)
 
     def cost(qp, x):
         P, q = np.asarray(qp.P, np.float64), np.asarray(qp.q, np.float64)
@@ -358,10 +360,8 @@ def test_soft_contact_mode(setup):
     soft = dataclasses.replace(CFG, contact_mode="soft")
     assert S.tm.rows(soft) == S.tm.rows(CFG) - 12
 
-    @jax.jit
     def build_soft(dx, refs, stance):
-        dx = mjx.fwd_velocity(S.mx, mjx.fwd_position(S.mx, dx))
-        return T.build_qp(S.tm, soft, S.mx, dx, refs, stance)
+        return S.builder(soft)(S.prep(dx), refs, stance)
 
     nu = S.m.nu
     for seed, stance in ((1, (1.0, 1.0)), (2, (1.0, 0.0))):

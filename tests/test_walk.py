@@ -13,22 +13,33 @@ from mjx_loco import walk_demo as W
 
 SPEED = 0.5
 STEPS = 80           # policy steps at 33 Hz: 2.4 s, about 6 touchdowns (T = 0.4 s)
+ENVS = 8             # = tests/test_env.py's batch, so the shared env's programs are reused
 
 
 @pytest.fixture(scope="module")
-def result(tmp_path_factory):
-    cfg = W.WalkConfig(flat_envs=2, envs_per_family=0, steps=STEPS, chunk=STEPS, speed=SPEED,
+def result(tmp_path_factory, shared_env):
+    """8 flat envs on the session's shared env (tests/conftest.py): its batched reset and step at
+    this batch size are the programs tests/test_env.py compiled, so nothing big compiles here."""
+    assert shared_env.cfg.vx_range == (SPEED, SPEED)
+    cfg = W.WalkConfig(flat_envs=ENVS, envs_per_family=0, steps=STEPS, chunk=STEPS // 2, speed=SPEED,
                        families=(W.FLAT,), seed=1)
     out = tmp_path_factory.mktemp("walk") / "walk.json"
-    res = W.run_walk(cfg, out_path=out, log=lambda *a: None)
+    res = W.run_walk(cfg, out_path=out, log=lambda *a: None, env=shared_env)
     assert out.exists()
     return res
+
+
+def test_walk_refuses_an_env_with_another_command(shared_env):
+    from mjx_loco.common import UsageError
+    with pytest.raises(UsageError, match=r"command ranges vx \(0.5, 0.5\) .* for a walk at 0.3 m/s"):
+        W.run_walk(W.WalkConfig(flat_envs=2, envs_per_family=0, steps=5, speed=0.3, families=(W.FLAT,)),
+                   env=shared_env, log=lambda *a: None)
 
 
 def test_flat_walk_survives_and_tracks_command(result):
     r = result["families"][W.FLAT]
     assert result["complete"] and abs(r["horizon_s"] - STEPS * 0.03) < 1e-6
-    assert r["envs"] == 2
+    assert r["envs"] == ENVS
     assert r["success_rate"] == 1.0, r             # no fall, tilt or NaN in 2.4 s
     assert r["nan_terminations"] == 0
     # it steps (stance/swing switches at touchdown, 0.4 s steps), it does not shuffle in place

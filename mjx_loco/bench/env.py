@@ -237,7 +237,7 @@ def model_counts(env: LocoEnv) -> dict:
                     "qp_tick_iters": None if env.cfg.qp_tick is None else int(env.cfg.qp_tick.iters),
                     "qp_ruiz_iters": int(qp.scaling), "qp_warm_scaling": bool(qp.warm_scaling),
                     "qp_triangular": qp.triangular, "qp_loop": qp.loop,
-                    "qp_backend": qp.backend, "qp_pallas_warps": int(qp.pallas_warps), "qp_matvec": qp.matvec, "qp_factor": qp.factor,
+                    "qp_backend": qp.backend, "qp_pallas_warps": int(qp.pallas_warps), "qp_matvec": qp.matvec,
                     "qp_backend_used": "pallas" if admm._use_fused(qp, jnp.float32) else "xla"})
     return out
 

@@ -110,9 +110,6 @@ def _parse(argv):
                         "(the 'loopk' row keeps the controller's own; default: none)")
     p.add_argument("--loop-sym", action="store_true",
                    help="also time the loop kernel with QPSettings.matvec='symmetric' (rows loopk-sym*)")
-    p.add_argument("--loop-factor", action="store_true",
-                   help="also time every loop-kernel row with the factorisation kernel (QPSettings.factor="
-                        "'pallas'; rows loopk*-fk)")
     p.add_argument("--warm-scaling", action=argparse.BooleanOptionalAction, default=None,
                    help="warm XLA rows: one Ruiz step from the previous solution's equilibration (QPSettings "
                         "scaling=1, warm_scaling=True), or with --no-warm-scaling OSQP's 10 from the identity "
@@ -345,9 +342,6 @@ def _main(argv: Sequence[str] | None = None) -> None:
         loop_s = {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
                       base_l, matvec=mv, pallas_warps=base_l.pallas_warps if w is None else w).validate()
                   for tag, mv in forms for w in [None] + list(a.loop_warps)}
-        if a.loop_factor:   # the same rows with the factorisation as one kernel per QP (qp/fused.py factor_call)
-            loop_s.update({f"{k}-fk": dataclasses.replace(v, factor="pallas").validate() for k, v in list(loop_s.items())
-                           if v.factor != "pallas"})
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),

@@ -86,7 +86,6 @@ BACKENDS = ("xla", "pallas", "auto")
 TRIANGULAR = ("trsm", "blocked", "blocked_chol", "auto")   # QPSettings.triangular
 LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
-FACTORS = ("xla", "pallas", "auto")        # QPSettings.factor
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -152,17 +151,11 @@ class QPSettings:
     # against 99.1 + 92.4 for the Cholesky and the blocked inverse, the controller's warm solve 618
     # against 667 ns (with the loop kernel 410 against 488); auto picks it since. The default stays trsm so that the cold default is one program
     # everywhere; the controller's settings use "auto" (control.tsid.controller_qp_settings).
+    # A Pallas factorisation kernel (K, L⁻¹, L⁻¹Aᵀ, S in 16×16 tiles) and a one-kernel
+    # factor+iterations solve were tried and timed slower than XLA's factor on an H100
+    # (BENCHMARKS.md, "The factor kernel and the one-kernel solve, timed"), so they were removed;
+    # the code is in git history at commit cf4c826.
     triangular: str = "trsm"
-    # Where the factorisation runs (K = P + σI + Aᵀ diag(ρ) A, L⁻¹, L⁻¹Aᵀ, S and c: `_factor`):
-    # "xla" (the batched ops above, by `triangular`) or "pallas" (qp/fused.py factor_call: one
-    # kernel per QP on 16×16 register tiles with blocked_chol's algebra; float32 only; interpreted
-    # off the GPU). With the loop kernel too (loop="pallas", or "auto" on a GPU), one kernel per QP
-    # does the factorisation, the iterations (always in the paired S w / Sᵀ w form) and x̃
-    # (fused.factor_loop_call). "auto": pallas on a GPU for float32, else xla. Same algebra,
-    # results equal up to float32 rounding (tests/test_qp_fused.py). Slower than XLA's factor on
-    # an H100 (BENCHMARKS.md, "The factor kernel and the one-kernel solve, timed"), so nothing
-    # defaults to it.
-    factor: str = "xla"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
@@ -242,8 +235,6 @@ class QPSettings:
             bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
         if self.triangular not in TRIANGULAR:
             bad(f"QPSettings.triangular={self.triangular!r}; allowed: {', '.join(TRIANGULAR)}")
-        if self.factor not in FACTORS:
-            bad(f"QPSettings.factor={self.factor!r}; allowed: {', '.join(FACTORS)}")
         if self.backend not in BACKENDS:
             bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
         if self.loop not in LOOPS:
@@ -470,7 +461,7 @@ def chol_inv_blocked(K, leaf: int = 8):
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
 
-def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", kernel=None):
+def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -482,16 +473,8 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", kernel=Non
     ‖K‖_∞ / max_cond (a Gershgorin bound on λ_max), which caps cond(K) at max_cond. With the
     proximal term the fixed point is still the QP's solution; only the convergence of flat
     directions slows, and only on QPs that need it.
-
-    kernel: QPSettings to run all of this as qp/fused.py's factor kernel (QPSettings.factor), or None.
     """
     n = q.shape[-1]
-    if kernel is not None:
-        from mjx_loco.qp import fused
-        m = A.shape[-2]
-        S, Bt, Linv, b, cvec, sig, bad = fused.factor_call(P, q, xc, A, rho_vec, sigma, max_cond, kernel)
-        return _Factor(S=S[:, :m, :m], cvec=cvec[:, :m], Linv=Linv[:, :n, :n], Bt=Bt[:, :n, :m], b=b[:, :n],
-                       sig=sig, bad=bad)
     eye = jnp.eye(n, dtype=q.dtype)
     K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
     kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=-1), axis=-1)
@@ -643,19 +626,8 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             segs.append((start == 0 and bool(segs), min(seg, n_it - start)))
     y_prev = y
     rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-    fkern = _factor_kernel_settings(settings, dtype)
-    # factorisation kernel and loop kernel together: one kernel does both and the final x̃
-    # (qp/fused.py factor_loop_call), so S, L⁻¹Aᵀ, L⁻¹ never leave the chip
-    one_kernel = bool(segs) and fkern is not None and _use_loop_kernel(settings, dtype, bounds)
-    if one_kernel:
-        from mjx_loco.qp import fused
-        xs, z, y, y_prev, _sig, fbad = fused.factor_loop_call(Ps, qs, xc, As, rho_vec, ls, us, z, y, settings.sigma,
-                                                              _max_cond(settings, dtype), settings)
-        F = None
-    else:
-        F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                    fkern)
-        fbad = F.bad
+    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
+    fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
         """Segment start: a ρ update (re-estimate, refactor) or a proximal-centre refresh."""
@@ -663,8 +635,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                        fkern)
+            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):
@@ -676,9 +647,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
 
     rest = segs[1:]
-    if one_kernel:
-        rest = []
-    elif segs and _use_loop_kernel(settings, dtype, bounds):
+    if segs and _use_loop_kernel(settings, dtype, bounds):
         from mjx_loco.qp import fused
         z, y, y_prev, b = fused.loop_call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
         F = F.replace(b=b)
@@ -705,8 +674,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, k, settings, y_prev)
     flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
 
-    if not one_kernel:
-        xs = _x_from_w(F, rho_vec * z - y)
+    xs = _x_from_w(F, rho_vec * z - y)
     # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) ---
     dy = y - y_prev
     ndy = _amax(dy)
@@ -854,19 +822,6 @@ def _use_fused(settings, dtype) -> bool:
             raise UsageError(f"QPSettings.backend='pallas' cannot run {why}; use backend='xla' or 'auto'")
         return True
     return why is None and jax.default_backend() == "gpu"     # auto
-
-
-def _factor_kernel_settings(settings, dtype):
-    """QPSettings.factor: the settings to run _factor on qp/fused.py's kernel with, or None."""
-    if settings.factor == "xla":
-        return None
-    if settings.factor == "pallas":
-        if jnp.dtype(dtype) != jnp.float32:
-            raise UsageError(f"QPSettings.factor='pallas' needs float32; got dtype {jnp.dtype(dtype).name}; "
-                             f"use factor='auto'")
-        return settings
-    ok = jnp.dtype(dtype) == jnp.float32 and jax.default_backend() == "gpu"     # auto
-    return settings if ok else None
 
 
 def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:

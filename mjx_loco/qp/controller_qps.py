@@ -15,8 +15,9 @@ in position and velocity on the closed-chain model); refs: standing at 0.92 m, h
 foot 5 cm ahead and 4 cm above its sole, foot velocity 0.1, acceleration -0.5, base velocity
 (0.3, -0.1, 0). The stance mask is drawn per QP (double, left, right single support by default).
 
-The QPs are built on the host's default jax device by one jitted, vmapped call (mjx
-fwd_position + fwd_velocity + build_qp) at HIGHEST matmul precision (TF32 on NVIDIA GPUs would
+The QPs are built on the host's default jax device by jitted, vmapped calls (mjx
+fwd_position + fwd_velocity per robot variant, then build_qp per TSIDConfig; BUILD_CHUNK states
+per call) at HIGHEST matmul precision (TF32 on NVIDIA GPUs would
 perturb the QP data; platform.md "Numerics"). Bounds keep build_qp's +-inf.
 """
 from __future__ import annotations
@@ -31,32 +32,56 @@ from mjx_loco.qp.tsid_like import VARIANTS, QPBatch
 # stance mask (left, right) of each tsid_like variant name
 STANCE_OF = {"double": (1.0, 1.0), "single_left": (1.0, 0.0), "single_right": (0.0, 1.0), "flight": (0.0, 0.0)}
 DEFAULT_MIX = ("double", "single_left", "single_right")
+BUILD_CHUNK = 32     # states per call of the jitted builder (controller_batch)
 
 
-class _Ctx:
-    """Host model, TSID constants and the jitted batched builder of one (closed_chain, cfg)."""
+class _Model:
+    """Host model, TSID constants and the jitted batched MJX stages (fwd_position + fwd_velocity) of
+    one robot variant, shared by every TSIDConfig built on it: the MJX stages are most of the
+    builder's compile (about 18 s on a 2-core CPU), build_qp itself much less."""
 
-    def __init__(self, closed_chain: bool, cfg):
+    def __init__(self, closed_chain: bool):
         import jax
         from mujoco import mjx
 
         from mjx_loco import robot
         from mjx_loco.control import tsid as T
 
-        self.cfg = cfg
         self.m = robot.load_model(closed_chain=closed_chain)
         self.info = robot.robot_info(self.m)
         self.tm = T.make_tsid_model(self.m, self.info)
         self.mx = mjx.put_model(self.m)
+        mx = self.mx
+
+        def stages(dx, qpos, qvel):
+            return mjx.fwd_velocity(mx, mjx.fwd_position(mx, dx.replace(qpos=qpos, qvel=qvel)))
+
+        self.stages = jax.jit(jax.vmap(stages, in_axes=(None, 0, 0)))
+
+
+@functools.lru_cache(maxsize=2)
+def _model(closed_chain: bool) -> _Model:
+    return _Model(closed_chain)
+
+
+class _Ctx:
+    """The robot variant's _Model and the jitted batched builder of one TSIDConfig."""
+
+    def __init__(self, closed_chain: bool, cfg):
+        import jax
+
+        from mjx_loco.control import tsid as T
+
+        self.cfg = cfg
+        base = _model(closed_chain)
+        self.m, self.info, self.tm, self.mx = base.m, base.info, base.tm, base.mx
         mx, tm = self.mx, self.tm
+        qp_of = jax.jit(jax.vmap(lambda dx, refs, stance: T.build_qp(tm, cfg, mx, dx, refs, stance)[0]))
 
-        def one(dx, qpos, qvel, refs, stance):
-            dx = dx.replace(qpos=qpos, qvel=qvel)
-            dx = mjx.fwd_velocity(mx, mjx.fwd_position(mx, dx))
-            qp, _ = T.build_qp(tm, cfg, mx, dx, refs, stance)
-            return qp
+        def build(dx0, qpos, qvel, refs, stance):
+            return qp_of(base.stages(dx0, qpos, qvel), refs, stance)
 
-        self.build = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)))
+        self.build = build
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -64,12 +89,17 @@ class _Ctx:
         return self.tm.n_vars(self.cfg), self.tm.rows(self.cfg)
 
 
-@functools.lru_cache(maxsize=4)
 def context(closed_chain: bool = False, cfg=None) -> _Ctx:
-    """Cached per (closed_chain, cfg): the jitted builder compiles once per process and batch size."""
+    """Cached per (closed_chain, cfg; None = TSIDConfig()): the jitted builder compiles once per
+    process (its MJX stages once per robot variant)."""
     from mjx_loco.control.tsid import TSIDConfig
 
-    return _Ctx(closed_chain, TSIDConfig() if cfg is None else cfg)
+    return _context(bool(closed_chain), TSIDConfig() if cfg is None else cfg)
+
+
+@functools.lru_cache(maxsize=16)
+def _context(closed_chain: bool, cfg) -> _Ctx:
+    return _Ctx(closed_chain, cfg)
 
 
 def random_state(m, info, rng):
@@ -125,7 +155,8 @@ def _mix(stance_mix) -> tuple[str, ...]:
 def controller_batch(n_qps: int, seed: int = 0, closed_chain: bool = False,
                      stance_mix: Union[bool, str, Sequence[str]] = True, cfg=None) -> QPBatch:
     """`n_qps` QPs of the TSID controller (float64 numpy, tsid_like.QPBatch; `variant` indexes
-    tsid_like.VARIANTS) at random states (`random_state`), built by one jitted vmapped call.
+    tsid_like.VARIANTS) at random states (`random_state`), built by a jitted vmapped call per
+    BUILD_CHUNK states.
 
     stance_mix: True (double, left, right single support in equal numbers, shuffled), False (all
     double support), or variant names ("double", "single_left", "single_right", "flight") to
@@ -153,12 +184,22 @@ def controller_batch(n_qps: int, seed: int = 0, closed_chain: bool = False,
     for _ in range(n_qps):
         d, r = random_state(m, info, rng)
         qpos.append(d.qpos.copy()), qvel.append(d.qvel.copy()), refs.append(r)
-    refs = jax.tree.map(lambda *xs: jnp.stack(xs), *refs)
+    # Built in chunks of BUILD_CHUNK states, the last one padded by repeating its last state and
+    # cut after: one compile per (closed_chain, cfg) whatever n_qps is, instead of one per batch
+    # size (about 13 s each on a 2-core CPU, and the tests ask for seven sizes).
+    pad = -n_qps % BUILD_CHUNK
+    rep = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)])      # noqa: E731
+    qpos, qvel, st = rep(np.stack(qpos)), rep(np.stack(qvel)), rep(stance)
+    refs = jax.tree.map(lambda *xs: rep(np.stack([np.asarray(x) for x in xs])), *refs)
     dx0 = mjx.put_data(m, d)   # template: every field the forward pass reads is recomputed from qpos, qvel
-    with jax.default_matmul_precision("highest"):
-        qp = ctx.build(dx0, jnp.asarray(np.stack(qpos), jnp.float32), jnp.asarray(np.stack(qvel), jnp.float32),
-                       refs, jnp.asarray(stance))
-    P, q, A, l, u = (np.asarray(a, np.float64) for a in qp)
+    parts = []
+    for i in range(0, len(qpos), BUILD_CHUNK):
+        sl = slice(i, i + BUILD_CHUNK)
+        with jax.default_matmul_precision("highest"):
+            qp = ctx.build(dx0, jnp.asarray(qpos[sl], jnp.float32), jnp.asarray(qvel[sl], jnp.float32),
+                           jax.tree.map(lambda a: jnp.asarray(a[sl]), refs), jnp.asarray(st[sl]))
+        parts.append([np.asarray(a, np.float64) for a in qp])
+    P, q, A, l, u = (np.concatenate(a)[:n_qps] for a in zip(*parts))
     return QPBatch(P, q, A, l, u, vid)
 
 
