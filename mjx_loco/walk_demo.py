@@ -125,7 +125,7 @@ def walk_env_config(cfg: WalkConfig, env_cfg: EnvConfig = EnvConfig(),
                                     "episode_length": max(env_cfg.episode_length, cfg.steps)})
 
 
-def _check_env(env: LocoEnv, cfg: WalkConfig, planner_cfg: PlannerConfig) -> None:
+def _check_env(env: LocoEnv, cfg: WalkConfig) -> None:
     """A prebuilt env for run_walk: the walk's command and horizon; any terrain observation (the blind
     planner reads none of it), the map for the perceptive one (HeuristicPlanner checks that)."""
     c = env.cfg
@@ -151,7 +151,7 @@ def run_walk(cfg: WalkConfig, env_cfg: EnvConfig = EnvConfig(), planner_cfg: Pla
     if env is None:
         env = LocoEnv(walk_env_config(cfg, env_cfg, planner_cfg))
     else:
-        _check_env(env, cfg, planner_cfg)
+        _check_env(env, cfg)
     env_cfg = env.cfg
     planner = jax.jit(jax.vmap(HeuristicPlanner(env, planner_cfg)))
     batches = _batches(cfg)
