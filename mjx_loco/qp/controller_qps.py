@@ -186,7 +186,8 @@ def controller_batch(n_qps: int, seed: int = 0, closed_chain: bool = False,
         qpos.append(d.qpos.copy()), qvel.append(d.qvel.copy()), refs.append(r)
     # Built in chunks of BUILD_CHUNK states, the last one padded by repeating its last state and
     # cut after: one compile per (closed_chain, cfg) whatever n_qps is, instead of one per batch
-    # size (about 13 s each on a 2-core CPU, and the tests ask for seven sizes).
+    # size (the tests ask for seven sizes). With test_qp_controller.py's other changes, that file
+    # took 37 s against 99 s in session 13's run.
     pad = -n_qps % BUILD_CHUNK
     rep = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)])      # noqa: E731
     qpos, qvel, st = rep(np.stack(qpos)), rep(np.stack(qvel)), rep(stance)
