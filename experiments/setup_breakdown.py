@@ -33,6 +33,12 @@ Sessions 11-13 also timed a factorisation kernel (`factor_kernel_wK`) and a one-
 factor+iterations solve (`controller_setting_*_one_kernel_wK`, `..._factor_kernel_xla_loop`);
 those rows were removed with the kernels in session 14 (results kept in BENCHMARKS.md, "The
 factor kernel and the one-kernel solve, timed", and docs/bench/h100-s13/; code at commit cf4c826).
+
+Session 15 adds L⁻¹ from K with one QP per GPU thread (qp/lanes.py, QPSettings.triangular="lanes"):
+`lanes_chol_inv_wK` (K QPs per program), `lanes_chol_inv_and_LinvAt_from_K` (against the alt_chol
+row) and the controller's setting with it (`controller_setting_*_loop_pallas_lanes_sym_w2`); and the
+iterations with one QP per thread (`admm_loop_*_lanes_wK`, lanes.loop_call) and the controller's
+setting with both (`controller_setting_*_loop_lanes_lanes`).
 """
 from __future__ import annotations
 
@@ -152,6 +158,21 @@ def main(argv=None):
     ctrl_fns["loop_pallas_blocked_chol_sym_w2"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, loop="pallas", triangular="blocked_chol", matvec="symmetric",
                                            pallas_warps=2), warm=w).x)
+    # session 15: L⁻¹ from K with one QP per GPU thread (qp/lanes.py, QPSettings.triangular="lanes"),
+    # alone at 32 / 64 / 128 QPs per program, with L⁻¹Aᵀ (as the alt_chol row), and in the
+    # controller's setting (otherwise the row above)
+    from mjx_loco.qp import lanes
+    lanes_fns = {w: jax.jit(lambda K, w=w: lanes.chol_inv(K, lanes=w)) for w in (32, 64, 128)}
+    lanes_at = jax.jit(lambda K, A: (lambda X: (jnp.einsum("bij,bkj->bik", X, A, precision=HIGHEST), X))(
+        lanes.chol_inv(K)))
+    lanes_loop = {w: jax.jit(lambda F, z, y, w=w: lanes.loop_call(F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y,
+                                                                rho_vec, lo, hi, F.sig, st, lanes=w)[:2])
+                  for w in (32,)}
+    ctrl_fns["loop_lanes_lanes"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
+        P, q, A, l, u, dataclasses.replace(ctrl, loop="lanes", triangular="lanes"), warm=w).x)
+    ctrl_fns["loop_pallas_lanes_sym_w2"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
+        P, q, A, l, u, dataclasses.replace(ctrl, loop="pallas", triangular="lanes", matvec="symmetric",
+                                           pallas_warps=2), warm=w).x)
     ctrl_1 = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, iters=1, triangular="blocked_chol"), warm=w).x)
 
@@ -165,6 +186,9 @@ def main(argv=None):
                            (f"admm_loop_{a.iters}_kernel_sym_w2", loopk_s10, (F, z0, y0)),
                            ("alt_blocked_Linv_and_LinvAt", blocked, (L, As)),
                            ("alt_chol_inv_blocked_and_LinvAt_from_K", chol_blocked, (K, As)),
+                           *((f"lanes_chol_inv_w{w}", fn, (K,)) for w, fn in lanes_fns.items()),
+                           *((f"admm_loop_{a.iters}_lanes_w{w}", fn, (F, z0, y0)) for w, fn in lanes_loop.items()),
+                           ("lanes_chol_inv_and_LinvAt_from_K", lanes_at, (K, As)),
                            *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
                              for (k, t) in whole),
                            *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
@@ -190,6 +214,10 @@ def main(argv=None):
            "max_abs_diff_LinvAt": float(jnp.max(jnp.abs(Bt_b - W[..., :m]))),
            "max_abs_LinvAt": float(jnp.max(jnp.abs(W[..., :m])))}
     acc["max_abs_S"] = float(jnp.max(jnp.abs(S)))
+    if not a.only or "lanes" in a.only:
+        Linv_l = lanes_fns[32](K)
+        acc["lanes_LinvKLinvT_minus_I"] = float(jnp.max(jnp.abs(
+            jnp.einsum("bij,bjk,blk->bil", Linv_l, K, Linv_l, precision=HIGHEST) - eye)))
     print(json.dumps(acc))
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": B, "n": n, "m": m,
            "iters": a.iters, "reps": a.reps, "rows": rows, "accuracy": acc,

@@ -916,8 +916,9 @@ def add_qp_cli(p) -> None:
     p.add_argument("--single-stance", action=argparse.BooleanOptionalAction, default=None,
                    help="the QP carries only the stance foot's forces (TSIDConfig.single_stance: the same "
                         "solution, n 42 -> 30 and m 50 -> 34 on the open chain)")
-    p.add_argument("--qp-loop", default=None, choices=("xla", "pallas", "auto"),
-                   help="the ADMM iterations as XLA ops or one Pallas kernel per QP (QPSettings.loop; controller default auto = the kernel on a GPU)")
+    p.add_argument("--qp-loop", default=None, choices=("xla", "pallas", "lanes", "auto"),
+                   help="the ADMM iterations as XLA ops, one Pallas kernel per QP, or one QP per GPU thread "
+                        "(lanes) (QPSettings.loop; controller default auto = the per-QP kernel on a GPU)")
     p.add_argument("--qp-warps", type=int, default=None,
                    help="Triton warps per program of the QP kernels (QPSettings.pallas_warps: 1, 2, 4, 8, 16 or 32)")
     p.add_argument("--qp-matvec", default=None, choices=QP_MATVECS,

@@ -114,6 +114,9 @@ def _parse(argv):
                    help="warm XLA rows: one Ruiz step from the previous solution's equilibration (QPSettings "
                         "scaling=1, warm_scaling=True), or with --no-warm-scaling OSQP's 10 from the identity "
                         "(default: the controller's setting, which is the former)")
+    p.add_argument("--lanes", action="store_true",
+                   help="also time the loop-kernel row with L⁻¹ from qp/lanes.py (row loopk-lchol: "
+                        "QPSettings.triangular='lanes') and with the iterations there too (row lanes: loop='lanes')")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.warm_backends is not None:
@@ -342,6 +345,10 @@ def _main(argv: Sequence[str] | None = None) -> None:
         loop_s = {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
                       base_l, matvec=mv, pallas_warps=base_l.pallas_warps if w is None else w).validate()
                   for tag, mv in forms for w in [None] + list(a.loop_warps)}
+    if a.lanes and loop_s:   # one QP per GPU thread (qp/lanes.py): the factor's L⁻¹, then the loop too
+        base_l = next(iter(loop_s.values()))
+        loop_s["loopk-lchol"] = dataclasses.replace(base_l, triangular="lanes").validate()
+        loop_s["lanes"] = dataclasses.replace(base_l, triangular="lanes", loop="lanes").validate()
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),
@@ -496,7 +503,7 @@ def _table(result: dict, out: Path) -> None:
         print(f"fused kernel floor: {ff['ops'] / 1e6:.2f} M ops and {ff['bytes'] / 1e3:.1f} kB per QP "
               f"(tiles {ff['N']}x{ff['M']})")
     for r in result["results"]:
-        for key in [k for k in r if k in ("cold", "warm") or k.startswith(("fused", "loopk"))]:
+        for key in [k for k in r if k in ("cold", "warm") or k.startswith(("fused", "loopk", "lanes"))]:
             c = r[key]
             frac = "?" if c["frac_of_bandwidth"] is None else f"{100 * c['frac_of_bandwidth']:.0f}%"
             print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c['first_call_s']:.1f} | "

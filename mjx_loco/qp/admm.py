@@ -83,8 +83,8 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 
 # QPSettings.backend values: XLA ops, the fused Pallas kernel (qp/fused.py), or pallas on a GPU when allowed
 BACKENDS = ("xla", "pallas", "auto")
-TRIANGULAR = ("trsm", "blocked", "blocked_chol", "auto")   # QPSettings.triangular
-LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
+TRIANGULAR = ("trsm", "blocked", "blocked_chol", "lanes", "auto")   # QPSettings.triangular
+LOOPS = ("xla", "pallas", "lanes", "auto")          # QPSettings.loop
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
 
 @dataclasses.dataclass(frozen=True)
@@ -154,7 +154,9 @@ class QPSettings:
     # A Pallas factorisation kernel (K, L⁻¹, L⁻¹Aᵀ, S in 16×16 tiles) and a one-kernel
     # factor+iterations solve were tried and timed slower than XLA's factor on an H100
     # (BENCHMARKS.md, "The factor kernel and the one-kernel solve, timed"), so they were removed;
-    # the code is in git history at commit cf4c826.
+    # the code is in git history at commit cf4c826. "lanes": L⁻¹ from K by one scalar Cholesky and
+    # inverse per GPU thread, the batch on the lane axis (qp/lanes.py; float32; interpreted off the
+    # GPU, slow); not yet timed on a GPU when written (session 15).
     triangular: str = "trsm"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
@@ -174,7 +176,9 @@ class QPSettings:
     # works with warm_scaling. On an H100 (session 9, experiments/setup_breakdown.py, 16384 QPs of
     # n 50 / m 58) the 50 iterations took 174.7 ns per QP against 340 for XLA's loop; the
     # controller uses "auto" (control.tsid.controller_qp_settings). The solver's default stays
-    # "xla" (the cold default's ρ updates need it).
+    # "xla" (the cold default's ρ updates need it). "lanes": the same iterations with one QP per
+    # GPU thread (qp/lanes.py loop_call; float32, no ρ update; interpreted off the GPU, slow); not
+    # yet timed on a GPU when written (session 15).
     loop: str = "xla"
     # Triton warps per program of the fused kernels (speed only). 16: on an H100, 16384 random
     # n 42 / m 58 QPs at 50 iterations, the whole-solve kernel (backend="pallas") ran at 0.31M,
@@ -239,8 +243,8 @@ class QPSettings:
             bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
         if self.loop not in LOOPS:
             bad(f"QPSettings.loop={self.loop!r}; allowed: {', '.join(LOOPS)}")
-        if self.loop == "pallas" and any(k < self.iters for k in self.rho_updates):
-            bad(f"QPSettings.loop='pallas' runs no ρ update; got rho_updates={self.rho_updates!r} within "
+        if self.loop in ("pallas", "lanes") and any(k < self.iters for k in self.rho_updates):
+            bad(f"QPSettings.loop='{self.loop}' runs no ρ update; got rho_updates={self.rho_updates!r} within "
                 f"iters={self.iters} (use rho_updates=(), as QPSettings.warm does, or loop='auto')")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
@@ -491,16 +495,23 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
         triangular = "blocked_chol" if on_gpu() else "trsm"
     # Later solves with L become matvecs with L^-1 (cheaper on the GPU than batched trsm of
     # vectors, and each trsm costs ~1 s of CPU compile time).
-    if triangular == "blocked_chol":
-        # L⁻¹ straight from K (chol_inv_blocked): no library Cholesky, no L
-        Linv = chol_inv_blocked(K)
+    if triangular in ("blocked_chol", "lanes"):
+        # L⁻¹ straight from K: no library Cholesky, no L. "lanes": one QP per GPU thread
+        # (qp/lanes.py), "blocked_chol": XLA's blocked recursion (chol_inv_blocked)
+        if triangular == "lanes":
+            from mjx_loco.qp import lanes
+            if K.dtype != jnp.float32:
+                raise UsageError(f"QPSettings.triangular='lanes' needs float32; got {K.dtype} (use 'blocked_chol')")
+            Linv = lanes.chol_inv(K)
+        else:
+            Linv = chol_inv_blocked(K)
         bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
         Linv = jnp.where(bad[:, None, None], eye / dK[:, None, :], Linv)
     else:
         L = jnp.linalg.cholesky(K)
         bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
         L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
-    if triangular in ("blocked", "blocked_chol"):
+    if triangular in ("blocked", "blocked_chol", "lanes"):
         if triangular == "blocked":
             Linv = tri_inv_blocked(L)
         Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
@@ -648,8 +659,9 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
 
     rest = segs[1:]
     if segs and _use_loop_kernel(settings, dtype, bounds):
-        from mjx_loco.qp import fused
-        z, y, y_prev, b = fused.loop_call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
+        from mjx_loco.qp import fused, lanes
+        call = lanes.loop_call if settings.loop == "lanes" else fused.loop_call
+        z, y, y_prev, b = call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
         F = F.replace(b=b)
         rest = []
     elif segs:
@@ -829,9 +841,9 @@ def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:
     if settings.loop == "xla":
         return False
     ok = not rho_bounds and jnp.dtype(dtype) == jnp.float32
-    if settings.loop == "pallas":
+    if settings.loop in ("pallas", "lanes"):
         if not ok:
-            raise UsageError(f"QPSettings.loop='pallas' needs float32 and no ρ update within the iterations; "
+            raise UsageError(f"QPSettings.loop='{settings.loop}' needs float32 and no ρ update within the iterations; "
                              f"got dtype {jnp.dtype(dtype).name}, ρ updates at {list(rho_bounds)}; use loop='auto'")
         return True
     return ok and jax.default_backend() == "gpu"     # auto
