@@ -82,7 +82,7 @@ from mjx_loco.control import trajectories as traj
 from mjx_loco.control import tsid as tsid_lib
 from mjx_loco.qp import QPSettings
 from mjx_loco.qp.admm import BACKENDS as QP_BACKENDS, MATVECS as QP_MATVECS, TRIANGULAR as QP_TRIANGULAR
-from mjx_loco.common import UsageError, check, choice
+from mjx_loco.common import check, choice
 
 TERM_NAMES = ("vx", "vy", "swx", "swy", "swz", "swh", "swf", "a")   # eq. (9), in the order of w
 TERRAIN_OBS = ("latent", "map", "blind", "none")
@@ -586,7 +586,7 @@ class LocoEnv:
 
     def reset_on_terrain(self, key: jax.Array, heights: jax.Array, family: jax.Array) -> State:
         """Reset on a given terrain (heights (ny, nx), family id): new command and initial state."""
-        cfg, inf = self.cfg, self.info
+        cfg = self.cfg
         k = jax.random.split(key, 8)
         mx = self.model_for(heights)
         command = jnp.stack([jax.random.uniform(k[0], (), minval=cfg.vx_range[0], maxval=cfg.vx_range[1]),

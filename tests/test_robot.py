@@ -1,6 +1,5 @@
 """The Digit-like biped: mass, keyframes, names, hfield loading, and MJX vs MuJoCo C stepping."""
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest

@@ -30,7 +30,6 @@ checkpoint therefore carries everything needed to encode raw maps.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
