@@ -196,9 +196,17 @@ def main(argv=None):
                            ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev))):
         if a.only and not any(k.strip() and k.strip() in name for k in a.only.split(",")):
             continue
-        med, first = timed(fn, *args, reps=a.reps)
+        try:
+            med, first = timed(fn, *args, reps=a.reps)
+        except Exception as e:   # a kernel that fails to compile on this card: report it, time the rest
+            rows[name] = {"failed": f"{type(e).__name__}: {str(e)[:300]}"}
+            print(f"{name:30s} FAILED {rows[name]['failed']}", flush=True)
+            continue
         rows[name] = {"ms": med * 1e3, "ns_per_qp": med / B * 1e9, "first_call_s": first}
         print(f"{name:30s} {med * 1e3:9.3f} ms  {med / B * 1e9:8.1f} ns/QP  (first call {first:.2f} s)", flush=True)
+        if a.out:   # partial results survive a timeout
+            with open(a.out + ".partial", "w") as f:
+                json.dump({"device": jax.devices()[0].device_kind, "batch": B, "n": n, "m": m, "rows": rows}, f)
 
     # accuracy of the two triangular inverses (float32 against identity)
     Linv_t = W[..., m:]
@@ -214,7 +222,7 @@ def main(argv=None):
            "max_abs_diff_LinvAt": float(jnp.max(jnp.abs(Bt_b - W[..., :m]))),
            "max_abs_LinvAt": float(jnp.max(jnp.abs(W[..., :m])))}
     acc["max_abs_S"] = float(jnp.max(jnp.abs(S)))
-    if not a.only or "lanes" in a.only:
+    if (not a.only or "lanes" in a.only) and "failed" not in rows.get("lanes_chol_inv_w32", {}):
         Linv_l = lanes_fns[32](K)
         acc["lanes_LinvKLinvT_minus_I"] = float(jnp.max(jnp.abs(
             jnp.einsum("bij,bjk,blk->bil", Linv_l, K, Linv_l, precision=HIGHEST) - eye)))
