@@ -33,7 +33,9 @@ kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps), a
 the warm settings with only the ADMM iterations as one Pallas kernel per QP (QPSettings.loop=
 "pallas"). The controller runs XLA's setup with the loop kernel on a GPU (its loop="auto",
 since session 9), i.e. the "loopk" row, and XLA's loop elsewhere ("warm"); EnvConfig.with_qp(
-backend=..., loop=...) changes it.
+backend=..., loop=...) changes it. With --lanes, "loopk-lchol" is the loopk row with L⁻¹ from
+qp/lanes.py (QPSettings.triangular="lanes", one QP per GPU thread) and "lanes" has the iterations
+there too (loop="lanes").
 
 The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
 few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the

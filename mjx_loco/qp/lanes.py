@@ -79,10 +79,7 @@ def _lanes_call(K, lanes: int, interpret: bool):
         K = jnp.concatenate([K, jnp.broadcast_to(jnp.eye(n, dtype=K.dtype), (Bp - B, n, n))], axis=0)
     Kt = K.reshape(Bp, n * n).T                                 # (n·n, Bp): the batch on the lanes
     spec = pl.BlockSpec((n * n, lanes), lambda i: (0, i))
-    kw = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plt
-        kw["compiler_params"] = plt.CompilerParams(num_warps=lanes // 32, num_stages=1)
+    kw = _compiler_kw(lanes, interpret)
     Xt = pl.pallas_call(
         functools.partial(_kernel, n=n),
         out_shape=jax.ShapeDtypeStruct((n * n, Bp), jnp.float32),
@@ -96,24 +93,38 @@ def _lanes_call(K, lanes: int, interpret: bool):
     return Xt.T.reshape(Bp, n, n)[:B]
 
 
-@functools.lru_cache(maxsize=None)
-def _batched_fn(lanes: int, interpret: bool):
-    """chol_inv on a flat batch (B, n, n), with a vmap rule that folds vmapped axes into B."""
+def _folded(fn):
+    """fn on flat batches (every operand and result has the QP batch as axis 0), with a vmap rule
+    that folds the vmapped axis into that batch: one kernel over every env's QPs. Unbatched
+    operands are broadcast first."""
 
     @jax.custom_batching.custom_vmap
-    def f(K):
-        return _lanes_call(K, lanes, interpret)
+    def f(*args):
+        return fn(*args)
 
     @f.def_vmap
-    def rule(axis_size, in_batched, K):
-        (batched,) = in_batched
-        if not batched:
-            return f(K), False
-        E = K.shape[0]
-        out = f(K.reshape((E * K.shape[1],) + K.shape[2:]))
-        return out.reshape(K.shape), True
+    def rule(axis_size, in_batched, *args):
+        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
+        E, B = args[0].shape[:2]
+        out = f(*(a.reshape((E * B,) + a.shape[2:]) for a in args))
+        if isinstance(out, tuple):
+            return tuple(o.reshape((E, B) + o.shape[1:]) for o in out), (True,) * len(out)
+        return out.reshape((E, B) + out.shape[1:]), True
 
     return f
+
+
+def _compiler_kw(lanes: int, interpret: bool) -> dict:
+    if interpret:
+        return {}
+    from jax.experimental.pallas import triton as plt
+    return {"compiler_params": plt.CompilerParams(num_warps=lanes // 32, num_stages=1)}
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_fn(lanes: int, interpret: bool):
+    """chol_inv on a flat batch (B, n, n)."""
+    return _folded(lambda K: _lanes_call(K, lanes, interpret))
 
 
 def chol_inv(K, lanes: int = LANES, interpret=None):
@@ -237,10 +248,7 @@ def _loop_lanes_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, *, iters, p
     args = (pad(S[:, jnp.asarray(rows), jnp.asarray(cols)]).T, T(Bt), T(Linv), T(qs), T(b), T(z), T(y),
             pad(rho_vec, 1.0).T, pad(ls, -1.0).T, pad(us, 1.0).T, pad(sig[:, None]).T)
     spec = lambda k: pl.BlockSpec((k, lanes), lambda i: (0, i))     # noqa: E731
-    kw = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plt
-        kw["compiler_params"] = plt.CompilerParams(num_warps=lanes // 32, num_stages=1)
+    kw = _compiler_kw(lanes, interpret)
     kernel = functools.partial(_loop_kernel, n=n, m=m, iters=iters, prox_every=prox_every, alpha=alpha)
     zo, yo, ypo, bo = pl.pallas_call(
         kernel,
@@ -258,20 +266,7 @@ def _loop_lanes_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, *, iters, p
 @functools.lru_cache(maxsize=None)
 def _loop_fn(iters: int, prox_every: int, alpha: float, lanes: int, interpret: bool):
     kw = dict(iters=iters, prox_every=prox_every, alpha=alpha, lanes=lanes, interpret=interpret)
-
-    @jax.custom_batching.custom_vmap
-    def f(*args):
-        return _loop_lanes_call(*args, **kw)
-
-    @f.def_vmap
-    def rule(axis_size, in_batched, *args):
-        # fold the vmapped axis into the batch (unbatched operands broadcast first)
-        args = [a if bt else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, bt in zip(args, in_batched)]
-        E, B = args[0].shape[:2]
-        out = f(*(a.reshape((E * B,) + a.shape[2:]) for a in args))
-        return tuple(o.reshape((E, B) + o.shape[1:]) for o in out), (True,) * len(out)
-
-    return f
+    return _folded(lambda *args: _loop_lanes_call(*args, **kw))
 
 
 def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, lanes: int = LANES, interpret=None):
