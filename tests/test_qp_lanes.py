@@ -83,9 +83,8 @@ def test_bad_settings():
                   QPSettings.warm(5, triangular="lanes"))
 
 
-def test_kernel_lowers_to_triton_at_the_controllers_size(monkeypatch):
-    """n 38 (the closed chain's single-stance QP) compiled for CUDA, as the env calls it (under
-    jax.vmap): Pallas' Triton lowering rules run and MLIR verifies the module."""
+def _verified_lowering(monkeypatch, one, shapes):
+    """Lower jax.jit(jax.vmap(one)) for CUDA on this host; MLIR's verifier result per Triton module."""
     from jax._src.pallas.triton import lowering as triton_lowering
 
     orig = triton_lowering.lower_jaxpr_to_triton_module
@@ -93,14 +92,20 @@ def test_kernel_lowers_to_triton_at_the_controllers_size(monkeypatch):
 
     def lower_and_verify(*a, **k):
         res = orig(*a, **k)
-        verified.append(res.module.operation.verify())
+        verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
         return res
 
     monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
+    jax.jit(jax.vmap(one)).trace(*[jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]).lower(
+        lowering_platforms=("cuda",))
+    return verified
+
+
+def test_kernel_lowers_to_triton_at_the_controllers_size(monkeypatch):
+    """n 38 (the closed chain's single-stance QP) compiled for CUDA, as the env calls it (under
+    jax.vmap): Pallas' Triton lowering rules run and MLIR verifies the module."""
     one = lambda K: lanes.chol_inv(K[None], interpret=False)[0]     # noqa: E731
-    text = jax.jit(jax.vmap(one)).trace(jax.ShapeDtypeStruct((64, 38, 38), jnp.float32)).lower(
-        lowering_platforms=("cuda",)).as_text()
-    assert verified == [True] and "triton" in text
+    assert _verified_lowering(monkeypatch, one, [(64, 38, 38)]) == [True]
 
 
 # --- QPSettings.loop="lanes": the iterations with one QP per thread ---------------------------
@@ -158,17 +163,6 @@ def test_solver_with_the_lanes_loop_equals_xla():
 def test_loop_kernel_lowers_to_triton(monkeypatch):
     """The loop kernel compiled for CUDA under jax.vmap (small n, m: the op types, which the
     lowering rules see, do not depend on the size)."""
-    from jax._src.pallas.triton import lowering as triton_lowering
-
-    orig = triton_lowering.lower_jaxpr_to_triton_module
-    verified = []
-
-    def lower_and_verify(*a, **k):
-        res = orig(*a, **k)
-        verified.append(res.module.operation.verify())
-        return res
-
-    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
     st = QPSettings.warm(20, loop="lanes", prox_every=7)
     n, m, B = 8, 11, 64
 
@@ -176,6 +170,4 @@ def test_loop_kernel_lowers_to_triton(monkeypatch):
         return [o[0] for o in lanes.loop_call(*(x[None] for x in a), st, interpret=False)]
 
     shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
-    jax.jit(jax.vmap(one)).trace(*[jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]).lower(
-        lowering_platforms=("cuda",))
-    assert verified == [True]
+    assert _verified_lowering(monkeypatch, one, shapes) == [True]
