@@ -45,3 +45,31 @@ SHARED_SPEED = 0.5
 def shared_env():
     from mjx_loco.env import EnvConfig, LocoEnv
     return LocoEnv(EnvConfig(terrain_obs="map", vx_range=(SHARED_SPEED, SHARED_SPEED), vy_range=(0.0, 0.0)))
+
+
+@pytest.fixture
+def lower_triton(monkeypatch):
+    """`lower_triton(one, shapes)`: lower jax.jit(jax.vmap(one)) for CUDA on this host (no GPU
+    needed) and return MLIR's verifier result for each Triton module it makes. This runs Pallas'
+    Triton lowering rules, which the interpreter used on the CPU does not."""
+    import jax
+    import jax.numpy as jnp
+    from jax._src.pallas.triton import lowering as triton_lowering
+
+    orig = triton_lowering.lower_jaxpr_to_triton_module
+    verified = []
+
+    def lower_and_verify(*a, **k):
+        res = orig(*a, **k)
+        verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
+        return res
+
+    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
+
+    def run(one, shapes):
+        args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+        text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text
+        return list(verified)
+
+    return run

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 import jax
-import jax.numpy as jnp
 
 from mjx_loco.common import UsageError
 from mjx_loco.qp import (FLAG_BOUNDS_INVERTED, FLAG_NONFINITE_INPUT, FLAG_PRIMAL_INFEASIBLE, FLAGS_FAILED,
@@ -162,27 +161,8 @@ def test_backend_selection_and_errors():
             solve(*(np.asarray(a, np.float64) for a in arrs), PAL)
 
 
-def _lower_and_verify(monkeypatch, one, shapes):
-    """Lower `jax.vmap(one)` for CUDA on this host and verify each Triton module it makes."""
-    from jax._src.pallas.triton import lowering as triton_lowering
-
-    orig = triton_lowering.lower_jaxpr_to_triton_module
-    verified = []
-
-    def lower_and_verify(*a, **k):
-        res = orig(*a, **k)
-        verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
-        return res
-
-    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
-    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
-    text = jax.jit(jax.vmap(one)).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text
-    return verified
-
-
 @pytest.mark.parametrize("n,m", [(42, 58), (50, 66)])
-def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
+def test_fused_kernel_lowers_to_triton(n, m, lower_triton):
     """Lower the compiled (non-interpreted) kernel for CUDA on this host and verify the Triton
     module (MLIR's verifier): this runs Pallas' Triton lowering rules, which the interpreter does
     not. Both traps this catches were first seen on an H200 (jax 0.11.2): a negated constant
@@ -197,7 +177,7 @@ def test_fused_kernel_lowers_to_triton(n, m, monkeypatch):
 
     B = 3
     shapes = [(B, n, n), (B, n), (B, m, n), (B, m), (B, m), (B, n), (B, m), (B, m), (B,)]
-    assert _lower_and_verify(monkeypatch, one, shapes) == [True]
+    assert lower_triton(one, shapes) == [True]
 
 
 # --- QPSettings.loop="pallas": XLA's setup, the iterations as one kernel per QP ---------------
@@ -263,7 +243,7 @@ def test_loop_kernel_selection_and_errors():
 
 
 @pytest.mark.parametrize("n,m,matvec", [(42, 50, "einsum"), (50, 58, "einsum"), (38, 42, "symmetric")])
-def test_loop_kernel_lowers_to_triton(n, m, matvec, monkeypatch):
+def test_loop_kernel_lowers_to_triton(n, m, matvec, lower_triton):
     """As test_fused_kernel_lowers_to_triton, for the loop kernel at the open- and closed-chain
     sizes (no normal rows; the last the closed chain's single-stance QP), under jax.vmap as the
     env calls the solver."""
@@ -276,4 +256,4 @@ def test_loop_kernel_lowers_to_triton(n, m, matvec, monkeypatch):
 
     B = 3
     shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
-    assert _lower_and_verify(monkeypatch, one, shapes) == [True]
+    assert lower_triton(one, shapes) == [True]

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 import jax
-import jax.numpy as jnp
 
 from mjx_loco.common import UsageError
 from mjx_loco.qp import QPSettings, lanes, solve
@@ -83,29 +82,11 @@ def test_bad_settings():
                   QPSettings.warm(5, triangular="lanes"))
 
 
-def _verified_lowering(monkeypatch, one, shapes):
-    """Lower jax.jit(jax.vmap(one)) for CUDA on this host; MLIR's verifier result per Triton module."""
-    from jax._src.pallas.triton import lowering as triton_lowering
-
-    orig = triton_lowering.lower_jaxpr_to_triton_module
-    verified = []
-
-    def lower_and_verify(*a, **k):
-        res = orig(*a, **k)
-        verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
-        return res
-
-    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)
-    jax.jit(jax.vmap(one)).trace(*[jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]).lower(
-        lowering_platforms=("cuda",))
-    return verified
-
-
-def test_kernel_lowers_to_triton_at_the_controllers_size(monkeypatch):
+def test_kernel_lowers_to_triton_at_the_controllers_size(lower_triton):
     """n 38 (the closed chain's single-stance QP) compiled for CUDA, as the env calls it (under
     jax.vmap): Pallas' Triton lowering rules run and MLIR verifies the module."""
     one = lambda K: lanes.chol_inv(K[None], interpret=False)[0]     # noqa: E731
-    assert _verified_lowering(monkeypatch, one, [(64, 38, 38)]) == [True]
+    assert lower_triton(one, [(64, 38, 38)]) == [True]
 
 
 # --- QPSettings.loop="lanes": the iterations with one QP per thread ---------------------------
@@ -160,7 +141,7 @@ def test_solver_with_the_lanes_loop_equals_xla():
         QPSettings(loop="lanes").validate()
 
 
-def test_loop_kernel_lowers_to_triton(monkeypatch):
+def test_loop_kernel_lowers_to_triton(lower_triton):
     """The loop kernel compiled for CUDA under jax.vmap (small n, m: the op types, which the
     lowering rules see, do not depend on the size)."""
     st = QPSettings.warm(20, loop="lanes", prox_every=7)
@@ -170,4 +151,4 @@ def test_loop_kernel_lowers_to_triton(monkeypatch):
         return [o[0] for o in lanes.loop_call(*(x[None] for x in a), st, interpret=False)]
 
     shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
-    assert _verified_lowering(monkeypatch, one, shapes) == [True]
+    assert lower_triton(one, shapes) == [True]
