@@ -63,11 +63,13 @@ def test_solver_with_lanes_equals_blocked_chol_and_flags_a_bad_factor():
     ax = np.einsum("bij,bj->bi", A, rng.normal(size=(B, n)))
     l, u = (ax - 1).astype(np.float32), (ax + 1).astype(np.float32)
     a = solve(P, q, A, l, u, QPSettings.warm(60, triangular="blocked_chol"))
-    b = solve(P, q, A, l, u, QPSettings.warm(60, triangular="lanes"))
-    xa, xb = np.asarray(a.x), np.asarray(b.x)
-    assert np.abs(xa[:4] - xb[:4]).max() / max(1.0, np.abs(xa[:4]).max()) < 1e-4
-    assert np.asarray(b.flags)[4] & FLAG_FACTOR_FAILED and np.isfinite(xb).all()
-    np.testing.assert_array_equal(np.asarray(a.flags), np.asarray(b.flags))
+    # L⁻¹ alone in lanes, and the factor and the iterations both there (lanes.factor_and_loop)
+    for st in (QPSettings.warm(60, triangular="lanes"), QPSettings.warm(60, triangular="lanes", loop="lanes")):
+        b = solve(P, q, A, l, u, st)
+        xa, xb = np.asarray(a.x), np.asarray(b.x)
+        assert np.abs(xa[:4] - xb[:4]).max() / max(1.0, np.abs(xa[:4]).max()) < 1e-4
+        assert np.asarray(b.flags)[4] & FLAG_FACTOR_FAILED and np.isfinite(xb).all()
+        np.testing.assert_array_equal(np.asarray(a.flags), np.asarray(b.flags))
 
 
 def test_bad_settings():
@@ -123,6 +125,13 @@ def test_loop_matches_the_loop_kernel_and_vmap_folds():
     one = lambda *a: [o[0] for o in lanes.loop_call(*(x[None] for x in a), st)]    # noqa: E731
     for o, v in zip(out, jax.jit(jax.vmap(one))(*args)):
         np.testing.assert_array_equal(np.asarray(o), np.asarray(v))
+    # two lane groups per program, one after the other: the same numbers (a wrong group offset
+    # would mix QPs) up to rounding (the interpreter's XLA ops see other shapes); 40 QPs pad to
+    # one program of 64
+    for o, v in zip(out, lanes.loop_call(*args, st, groups=2)):
+        np.testing.assert_allclose(np.asarray(v), np.asarray(o), rtol=1e-5, atol=1e-6)
+    with pytest.raises(UsageError, match="groups=0; must be an int >= 1"):
+        lanes.loop_call(*args, st, groups=0)
 
 
 def test_solver_with_the_lanes_loop_equals_xla():
@@ -150,5 +159,78 @@ def test_loop_kernel_lowers_to_triton(lower_triton):
     def one(*a):
         return [o[0] for o in lanes.loop_call(*(x[None] for x in a), st, interpret=False)]
 
+    def grouped(*a):   # two lane groups per program: the loop over groups with dynamic lane offsets
+        return [o[0] for o in lanes.loop_call(*(x[None] for x in a), st, interpret=False, groups=2)]
+
     shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
     assert lower_triton(one, shapes) == [True]
+    assert lower_triton(grouped, shapes) == [True, True]
+
+
+# --- the factor and the iterations in one layout (lanes.factor_and_loop) ----------------------
+
+def test_factor_kernel_matches_float64_and_replaces_a_failed_factor():
+    """35 QPs (a padded batch of 64 lanes, two programs), n 9, m 11 with block 4 (a partial last
+    block of L⁻¹'s rows and of S's columns): L⁻¹, L⁻¹Aᵀ, S and b against float64; QP 3 is not
+    positive definite and gets diag(1/dK) with its products, and only it is flagged."""
+    rng = np.random.default_rng(7)
+    B, n, m = 35, 9, 11
+    K = _spd(rng, B, n)
+    K[3] = -K[3]
+    A = rng.normal(size=(B, m, n)).astype(np.float32)
+    dK = rng.uniform(0.5, 2.0, size=(B, n)).astype(np.float32)
+    r = rng.normal(size=(B, n)).astype(np.float32)
+    Bp = 64
+    T = lambda a: lanes._T(np.asarray(a), Bp)     # noqa: E731
+    Xt, Btt, St, bt, badt = lanes._factor_t(T(lanes._packed(K)), T(A), T(dK), T(r), n=n, m=m, lanes=32,
+                                            interpret=True)
+    rows, cols = np.tril_indices(n)
+    X = np.zeros((B, n, n))
+    X[:, rows, cols] = np.asarray(Xt).T[:B]
+    ref = np.linalg.inv(np.linalg.cholesky(np.where(np.arange(B)[:, None, None] == 3, np.eye(n), K).astype(np.float64)))
+    ref[3] = np.diag(1.0 / dK[3])
+    Bt_ref = ref @ np.swapaxes(A, 1, 2)
+    S = np.zeros((B, m, m))
+    mr, mc = np.tril_indices(m)
+    S[:, mr, mc] = np.asarray(St).T[:B]
+    S[:, mc, mr] = np.asarray(St).T[:B]
+    rel = lambda a, b: np.abs(a - b).max() / np.abs(b).max()      # noqa: E731
+    assert rel(X, ref) < 1e-5
+    assert rel(np.asarray(Btt).T[:B].reshape(B, n, m), Bt_ref) < 1e-5
+    assert rel(S, np.swapaxes(Bt_ref, 1, 2) @ Bt_ref) < 1e-5
+    assert rel(np.asarray(bt).T[:B], np.einsum("bij,bj->bi", ref, r)) < 1e-5
+    np.testing.assert_array_equal(np.asarray(badt)[0, :B] > 0.5, np.arange(B) == 3)
+
+
+def test_factor_and_loop_under_vmap_is_two_kernels_over_every_env():
+    rng = np.random.default_rng(8)
+    B, n, m = 40, 5, 7
+    S, Bt, Li, qs, b, z, y, rv, ls, us, sig = _loop_inputs(rng, B, n, m)
+    P = _spd(rng, B, n)
+    A = rng.normal(size=(B, m, n)).astype(np.float32)
+    K = P + np.einsum("bki,bk,bkj->bij", A, rv, A) + 1e-3 * np.eye(n, dtype=np.float32)
+    dK = np.sqrt(np.diagonal(K, axis1=1, axis2=2))
+    st = QPSettings.warm(9, prox_every=4, loop="lanes", triangular="lanes")
+    args = (K, A, dK, qs, qs, z, y, rv, ls, us, sig)
+    flat = lanes.factor_and_loop(*args, st)
+    one = lambda *a: [o[0] for o in lanes.factor_and_loop(*(x[None] for x in a), st)]    # noqa: E731
+    for o, v in zip(flat, jax.jit(jax.vmap(one))(*args)):
+        np.testing.assert_array_equal(np.asarray(o), np.asarray(v))
+    jaxpr = str(jax.make_jaxpr(jax.vmap(one))(*args))
+    assert jaxpr.count("pallas_call") == 2
+    assert jaxpr.count("GridMapping(grid=(2,),") == 2
+
+
+def test_factor_and_loop_kernels_lower_to_triton(lower_triton):
+    """factor_and_loop compiled for CUDA under jax.vmap: the factor kernel's loops with dynamic
+    row indices (n 9, m 11: partial blocks of 4) and the loop kernel with its x̃ output lower, and
+    MLIR verifies both modules. The op types do not depend on the size; the Cholesky at the
+    controller's n 38 is test_kernel_lowers_to_triton_at_the_controllers_size's."""
+    st = QPSettings.warm(20, loop="lanes", triangular="lanes", prox_every=7)
+    n, m, B = 9, 11, 64
+
+    def one(*a):
+        return [o[0] for o in lanes.factor_and_loop(*(x[None] for x in a), st, interpret=False)]
+
+    shapes = [(B, n, n), (B, m, n), (B, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
+    assert lower_triton(one, shapes) == [True, True]

@@ -465,6 +465,21 @@ def chol_inv_blocked(K, leaf: int = 8):
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
 
+def _k_matrix(P, A, rho_vec, sigma, max_cond):
+    """K = P + σI + Aᵀdiag(ρ)A with σ raised per QP to cap cond(K) (see _factor), σ (B,), and
+    dK (B,n): √diag(K) (regularised), whose diagonal stands in for L where the factor fails."""
+    K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
+    kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=-1), axis=-1)
+    sig = jnp.maximum(sigma, kmax / max_cond)
+    sig = jnp.where(jnp.isfinite(sig), sig, sigma)
+    K = K0 + sig[:, None, None] * jnp.eye(P.shape[-1], dtype=P.dtype)
+    # Replace a failed factor by the Cholesky factor of diag(K) (regularised): keeps the
+    # iteration finite; the QP is flagged.
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sig[:, None]))
+    dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
+    return K, sig, dK
+
+
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
@@ -480,15 +495,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     """
     n = q.shape[-1]
     eye = jnp.eye(n, dtype=q.dtype)
-    K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
-    kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=-1), axis=-1)
-    sig = jnp.maximum(sigma, kmax / max_cond)
-    sig = jnp.where(jnp.isfinite(sig), sig, sigma)
-    K = K0 + sig[:, None, None] * eye
-    # Replace a failed factor by the Cholesky factor of diag(K) (regularised): keeps the
-    # iteration finite; the QP is flagged.
-    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sig[:, None]))
-    dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
+    K, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond)
     m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
@@ -575,6 +582,62 @@ def _admm_loop(F: _Factor, z, y, rho_vec, l, u, iters, settings, y_prev):
     return jax.lax.fori_loop(0, iters, body, (z, y, y_prev), unroll=min(settings.unroll, iters))
 
 
+def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_eq, is_free, segs, bounds,
+                        settings):
+    """_solve_flat's factorisation and ADMM segments (XLA ops, or the loop kernel) on the scaled
+    QP. Returns (x̃, z, y, y_prev, ρ after its updates, factor failed)."""
+    dtype = qs.dtype
+    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
+    fbad = F.bad
+
+    def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
+        """Segment start: a ρ update (re-estimate, refactor) or a proximal-centre refresh."""
+        def rho_update(F, rho, rho_vec, fbad):
+            rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
+            xc = _x_from_w(F, rho_vec * z - y)
+            rho_vec = _rho_vector(rho, is_eq, is_free, settings)
+            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
+            return F, rho, rho_vec, fbad | F.bad
+
+        def prox(F, rho, rho_vec, fbad):
+            xc = _x_from_w(F, rho_vec * z - y)
+            return _set_q(F, qs, xc), rho, rho_vec, fbad
+
+        if isinstance(is_rho, bool):
+            return (rho_update if is_rho else prox)(F, rho, rho_vec, fbad)
+        return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
+
+    rest = segs[1:]
+    if segs and _use_loop_kernel(settings, dtype, bounds):
+        from mjx_loco.qp import fused, lanes
+        call = lanes.loop_call if settings.loop == "lanes" else fused.loop_call
+        z, y, y_prev, b = call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
+        F = F.replace(b=b)
+        rest = []
+    elif segs:
+        z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
+    if len(rest) > 1 and len({k for _, k in rest}) == 1:
+        # Equal segments (the default schedule): one compiled segment in a loop, the ρ updates
+        # chosen by lax.cond. Unrolling all of them costs ~1 s of CPU compile per factorisation.
+        seg_len = rest[0][1]
+        is_rho_arr = jnp.asarray([r for r, _ in rest])
+
+        def seg_body(j, carry):
+            F, z, y, y_prev, rho, rho_vec, fbad = carry
+            F, rho, rho_vec, fbad = refresh(is_rho_arr[j], F, z, y, rho, rho_vec, fbad)
+            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, seg_len, settings, y_prev)
+            return F, z, y, y_prev, rho, rho_vec, fbad
+
+        F, z, y, y_prev, rho, rho_vec, fbad = jax.lax.fori_loop(
+            0, len(rest), seg_body, (F, z, y, y_prev, rho, rho_vec, fbad))
+    else:
+        for is_rho, k in rest:
+            F, rho, rho_vec, fbad = refresh(is_rho, F, z, y, rho, rho_vec, fbad)
+            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, k, settings, y_prev)
+    xs = _x_from_w(F, rho_vec * z - y)
+    return xs, z, y, y_prev, rho, fbad
+
+
 def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=None):
     """The solver on flat batches: P (B,n,n), q (B,n), A (B,m,n), l/u (B,m)."""
     dtype = q.dtype
@@ -637,56 +700,20 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             segs.append((start == 0 and bool(segs), min(seg, n_it - start)))
     y_prev = y
     rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
-    fbad = F.bad
-
-    def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
-        """Segment start: a ρ update (re-estimate, refactor) or a proximal-centre refresh."""
-        def rho_update(F, rho, rho_vec, fbad):
-            rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
-            xc = _x_from_w(F, rho_vec * z - y)
-            rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
-            return F, rho, rho_vec, fbad | F.bad
-
-        def prox(F, rho, rho_vec, fbad):
-            xc = _x_from_w(F, rho_vec * z - y)
-            return _set_q(F, qs, xc), rho, rho_vec, fbad
-
-        if isinstance(is_rho, bool):
-            return (rho_update if is_rho else prox)(F, rho, rho_vec, fbad)
-        return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
-
-    rest = segs[1:]
-    if segs and _use_loop_kernel(settings, dtype, bounds):
-        from mjx_loco.qp import fused, lanes
-        call = lanes.loop_call if settings.loop == "lanes" else fused.loop_call
-        z, y, y_prev, b = call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
-        F = F.replace(b=b)
-        rest = []
-    elif segs:
-        z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
-    if len(rest) > 1 and len({k for _, k in rest}) == 1:
-        # Equal segments (the default schedule): one compiled segment in a loop, the ρ updates
-        # chosen by lax.cond. Unrolling all of them costs ~1 s of CPU compile per factorisation.
-        seg_len = rest[0][1]
-        is_rho_arr = jnp.asarray([r for r, _ in rest])
-
-        def seg_body(j, carry):
-            F, z, y, y_prev, rho, rho_vec, fbad = carry
-            F, rho, rho_vec, fbad = refresh(is_rho_arr[j], F, z, y, rho, rho_vec, fbad)
-            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, seg_len, settings, y_prev)
-            return F, z, y, y_prev, rho, rho_vec, fbad
-
-        F, z, y, y_prev, rho, rho_vec, fbad = jax.lax.fori_loop(
-            0, len(rest), seg_body, (F, z, y, y_prev, rho, rho_vec, fbad))
+    if settings.loop == "lanes" and settings.triangular == "lanes" and segs \
+            and _use_loop_kernel(settings, dtype, bounds):
+        # both in lanes kernels: the factor and the iterations in one layout (qp/lanes.py)
+        from mjx_loco.qp import lanes
+        if dtype != jnp.float32:
+            raise UsageError(f"QPSettings.triangular='lanes' needs float32; got {dtype} (use 'blocked_chol')")
+        K, sig, dK = _k_matrix(Ps, As, rho_vec, settings.sigma, _max_cond(settings, dtype))
+        z, y, y_prev, xs, fbad = lanes.factor_and_loop(K, As, dK, qs - sig[:, None] * xc, qs, z, y, rho_vec,
+                                                       ls, us, sig, settings)
     else:
-        for is_rho, k in rest:
-            F, rho, rho_vec, fbad = refresh(is_rho, F, z, y, rho, rho_vec, fbad)
-            z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, k, settings, y_prev)
+        xs, z, y, y_prev, rho, fbad = _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec,
+                                                     is_eq, is_free, segs, bounds, settings)
     flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
 
-    xs = _x_from_w(F, rho_vec * z - y)
     # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) ---
     dy = y - y_prev
     ndy = _amax(dy)

@@ -39,34 +39,46 @@ LANES = 32          # QPs per program (one warp)
 _LANE_CHOICES = (32, 64, 128, 256)
 
 
-def _kernel(k_ref, o_ref, *, n: int):
-    col = lambda i, j: i * n + j       # noqa: E731  row of the (n·n, lanes) block holding entry (i, j)
+def _chol_inv_columns(kval, n: int, emit):
+    """Cholesky–Crout of K (entries from `kval(i, j)`, i >= j), then X = L⁻¹ column by column;
+    `emit(i, j, v)` receives every entry of X (the upper triangle as zeros) as it is produced, so
+    that only one column of X is live at a time. Returns the pivots' inverses 1/L[j,j]."""
     L = [[None] * n for _ in range(n)]
     dinv = [None] * n
     for j in range(n):                 # Cholesky–Crout, column j
-        s = k_ref[col(j, j), :]
+        s = kval(j, j)
         for k in range(j):
             s = s - L[j][k] * L[j][k]
         d = jnp.sqrt(s)
         L[j][j] = d
         dinv[j] = 1.0 / d
         for i in range(j + 1, n):
-            t = k_ref[col(i, j), :]
+            t = kval(i, j)
             for k in range(j):
                 t = t - L[i][k] * L[j][k]
             L[i][j] = t * dinv[j]
     zero = jnp.zeros_like(dinv[0])
     for j in range(n):                 # X = L⁻¹, column j (only this column is live)
         X = {j: dinv[j]}
-        o_ref[col(j, j), :] = dinv[j]
+        emit(j, j, dinv[j])
         for i in range(j):
-            o_ref[col(i, j), :] = zero
+            emit(i, j, zero)
         for i in range(j + 1, n):
             t = L[i][j] * X[j]
             for k in range(j + 1, i):
                 t = t + L[i][k] * X[k]
             X[i] = -t * dinv[i]
-            o_ref[col(i, j), :] = X[i]
+            emit(i, j, X[i])
+    return dinv
+
+
+def _kernel(k_ref, o_ref, *, n: int):
+    col = lambda i, j: i * n + j       # noqa: E731  row of the (n·n, lanes) block holding entry (i, j)
+
+    def emit(i, j, v):
+        o_ref[col(i, j), :] = v
+
+    _chol_inv_columns(lambda i, j: k_ref[col(i, j), :], n, emit)
 
 
 def _lanes_call(K, lanes: int, interpret: bool):
@@ -121,6 +133,40 @@ def _compiler_kw(lanes: int, interpret: bool) -> dict:
     return {"compiler_params": plt.CompilerParams(num_warps=lanes // 32, num_stages=1)}
 
 
+class _LaneView:
+    """ref[i, :] of one `lanes`-wide group of a wider block: ref[i, off:off + lanes]."""
+
+    def __init__(self, ref, off, lanes):
+        self.ref, self.off, self.lanes = ref, off, lanes
+
+    def _idx(self, idx):
+        from jax.experimental import pallas as pl
+        return idx[0], pl.ds(self.off, self.lanes)
+
+    def __getitem__(self, idx):
+        return self.ref[self._idx(idx)]
+
+    def __setitem__(self, idx, v):
+        self.ref[self._idx(idx)] = v
+
+
+def _grouped(kernel, groups: int, lanes: int):
+    """A kernel over `groups` lane groups of `lanes` QPs each, one after the other in a loop.
+    Why: every QP of a launch is resident at once when the grid is one group per program
+    (16384 QPs are ~4 warps per SM), so the loop kernel's S (115 kB per group at m 42) does not
+    stay in the L1 between iterations; fewer, longer programs keep fewer groups per SM."""
+    if groups == 1:
+        return kernel
+
+    def run(*refs):
+        def body(g, c):
+            kernel(*(_LaneView(r, g * lanes, lanes) for r in refs))
+            return c
+        jax.lax.fori_loop(0, groups, body, 0)
+
+    return run
+
+
 @functools.lru_cache(maxsize=None)
 def _batched_fn(lanes: int, interpret: bool):
     """chol_inv on a flat batch (B, n, n)."""
@@ -160,7 +206,9 @@ def _tri(i, j):                       # packed lower-triangle row of entry (i, j
 
 
 def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
-                 zo_ref, yo_ref, ypo_ref, bo_ref, *, n, m, iters, prox_every, alpha):
+                 zo_ref, yo_ref, ypo_ref, bo_ref, xo_ref, *, n, m, iters, prox_every, alpha):
+    """S and L⁻¹ packed (lower triangles, _tri), Bt = L⁻¹Aᵀ row-major (n, m), every other operand
+    one row per entry; writes z, y, y_prev, b and x̃ = K⁻¹(Aᵀ(ρz - y) - q_eff) of the last iterate."""
     from mjx_loco.qp.fused import _schedule
 
     rd = lambda ref, k: [ref[i, :] for i in range(k)]      # noqa: E731
@@ -171,6 +219,9 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_re
 
     def bt(k, j):                     # (L⁻¹Aᵀ)[k, j], Bt is (n, m) row-major
         return Bt_ref[k * m + j, :]
+
+    def X(i, j):                      # L⁻¹[i, j], i >= j
+        return X_ref[_tri(i, j), :]
 
     def cvec_of(b):                   # c = -(L⁻¹Aᵀ)ᵀ b
         out = []
@@ -198,27 +249,31 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_re
     def run(k, c):
         return jax.lax.fori_loop(0, k, lambda _, c: step(c), c)
 
-    def refresh(c):                   # admm._solve_flat's prox: x_c = x̃(ρz - y), new b and c
-        z, y, yp, b, _ = c
+    def xtilde(z, y, b):              # admm._x_from_w: x̃ = L⁻ᵀ (L⁻¹Aᵀ w - b), w = ρz - y
         w = [rho[j] * z[j] - y[j] for j in range(m)]
         t = []
-        for k in range(n):            # t = L⁻¹Aᵀ w - b
+        for k in range(n):
             s = -b[k]
             for j in range(m):
                 s = s + bt(k, j) * w[j]
             t.append(s)
         xc = []
-        for i in range(n):            # x_c = L⁻ᵀ t (L⁻¹ lower: entries k >= i of column i)
-            s = X_ref[i * n + i, :] * t[i]
+        for i in range(n):            # L⁻ᵀ t: column i of L⁻¹, entries k >= i
+            s = X(i, i) * t[i]
             for k in range(i + 1, n):
-                s = s + X_ref[k * n + i, :] * t[k]
+                s = s + X(k, i) * t[k]
             xc.append(s)
+        return xc
+
+    def refresh(c):                   # admm._solve_flat's prox: x_c = x̃(ρz - y), new b and c
+        z, y, yp, b, _ = c
+        xc = xtilde(z, y, b)
         r = [qs[i] - sig * xc[i] for i in range(n)]
         bn = []
         for k in range(n):            # b = L⁻¹ (q - σ x_c)
-            s = X_ref[k * n, :] * r[0]
+            s = X(k, 0) * r[0]
             for i in range(1, k + 1):
-                s = s + X_ref[k * n + i, :] * r[i]
+                s = s + X(k, i) * r[i]
             bn.append(s)
         return z, y, yp, bn, cvec_of(bn)
 
@@ -230,52 +285,235 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_re
         ypo_ref[i, :] = y_prev[i]
     for k in range(n):
         bo_ref[k, :] = b[k]
+    for i, v in enumerate(xtilde(z, y, b)):
+        xo_ref[i, :] = v
+
+
+def _packed(M):
+    """(B, k, k) -> (B, k(k+1)/2): the lower triangle, rows in _tri order."""
+    k = M.shape[-1]
+    rows, cols = zip(*[(i, j) for i in range(k) for j in range(i + 1)])
+    return M[:, jnp.asarray(rows), jnp.asarray(cols)]
+
+
+def _pad_lanes(a, Bp, v=0.0):
+    """(B, ...) -> (Bp, ...) float32, padded lanes filled with v."""
+    a = a.astype(jnp.float32)
+    return jnp.pad(a, [(0, Bp - a.shape[0])] + [(0, 0)] * (a.ndim - 1), constant_values=v) if Bp > a.shape[0] else a
+
+
+def _T(a, Bp, v=0.0):
+    """(B, ...) -> (entries, Bp): the batch on the lane axis."""
+    return _pad_lanes(a, Bp, v).reshape(Bp, -1).T
+
+
+def _loop_t(St, Btt, Xt, qst, bt, zt, yt, rvt, lst, ust, sigt, *, n, m, iters, prox_every, alpha, lanes, interpret,
+            groups=1):
+    """The loop kernel on lane-layout operands (entries, Bp); returns (z, y, y_prev, b, x̃) the same way.
+    `groups`: lane groups per program, run one after the other (_grouped); Bp a multiple of
+    lanes·groups."""
+    from jax.experimental import pallas as pl
+
+    Bp = qst.shape[-1]
+    f32 = jnp.float32
+    args = (St, Btt, Xt, qst, bt, zt, yt, rvt, lst, ust, sigt)
+    w = lanes * groups
+    spec = lambda k: pl.BlockSpec((k, w), lambda i: (0, i))     # noqa: E731
+    kernel = _grouped(functools.partial(_loop_kernel, n=n, m=m, iters=iters, prox_every=prox_every, alpha=alpha),
+                      groups, lanes)
+    return pl.pallas_call(
+        kernel,
+        out_shape=tuple(jax.ShapeDtypeStruct((k, Bp), f32) for k in (m, m, m, n, n)),
+        grid=(Bp // w,),
+        in_specs=[spec(a.shape[0]) for a in args],
+        out_specs=tuple(spec(k) for k in (m, m, m, n, n)),
+        interpret=interpret,
+        name="mjx_loco_qp_loop_lanes",
+        **_compiler_kw(lanes, interpret),
+    )(*args)
 
 
 def _loop_lanes_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, *, iters, prox_every, alpha, lanes,
-                     interpret):
-    from jax.experimental import pallas as pl
-
+                     interpret, groups=1):
     Bn, n = qs.shape
     m = ls.shape[-1]
-    f32 = jnp.float32
-    Bp = -(-Bn // lanes) * lanes
-    rows, cols = zip(*[(i, j) for i in range(m) for j in range(i + 1)])
-    pad = lambda a, v=0.0: jnp.pad(a.astype(f32), [(0, Bp - Bn)] + [(0, 0)] * (a.ndim - 1),  # noqa: E731
-                                   constant_values=v) if Bp > Bn else a.astype(f32)
-    T = lambda a: pad(a).reshape(Bp, -1).T                          # noqa: E731  (k, Bp): batch on lanes
+    Bp = -(-Bn // (lanes * groups)) * lanes * groups
     # padded lanes: free rows (ρ = 1, bounds ±1), S = 0, so they stay finite
-    args = (pad(S[:, jnp.asarray(rows), jnp.asarray(cols)]).T, T(Bt), T(Linv), T(qs), T(b), T(z), T(y),
-            pad(rho_vec, 1.0).T, pad(ls, -1.0).T, pad(us, 1.0).T, pad(sig[:, None]).T)
-    spec = lambda k: pl.BlockSpec((k, lanes), lambda i: (0, i))     # noqa: E731
-    kw = _compiler_kw(lanes, interpret)
-    kernel = functools.partial(_loop_kernel, n=n, m=m, iters=iters, prox_every=prox_every, alpha=alpha)
-    zo, yo, ypo, bo = pl.pallas_call(
-        kernel,
-        out_shape=tuple(jax.ShapeDtypeStruct((k, Bp), f32) for k in (m, m, m, n)),
-        grid=(Bp // lanes,),
-        in_specs=[spec(a.shape[0]) for a in args],
-        out_specs=tuple(spec(k) for k in (m, m, m, n)),
-        interpret=interpret,
-        name="mjx_loco_qp_loop_lanes",
-        **kw,
-    )(*args)
-    return tuple(o.T[:Bn] for o in (zo, yo, ypo, bo))
+    out = _loop_t(_T(_packed(S), Bp), _T(Bt, Bp), _T(_packed(Linv), Bp), _T(qs, Bp), _T(b, Bp), _T(z, Bp),
+                  _T(y, Bp), _T(rho_vec, Bp, 1.0), _T(ls, Bp, -1.0), _T(us, Bp, 1.0), _T(sig[:, None], Bp),
+                  n=n, m=m, iters=iters, prox_every=prox_every, alpha=alpha, lanes=lanes, interpret=interpret,
+                  groups=groups)
+    return tuple(o.T[:Bn] for o in out[:4])
 
 
 @functools.lru_cache(maxsize=None)
-def _loop_fn(iters: int, prox_every: int, alpha: float, lanes: int, interpret: bool):
-    kw = dict(iters=iters, prox_every=prox_every, alpha=alpha, lanes=lanes, interpret=interpret)
+def _loop_fn(iters: int, prox_every: int, alpha: float, lanes: int, interpret: bool, groups: int = 1):
+    kw = dict(iters=iters, prox_every=prox_every, alpha=alpha, lanes=lanes, interpret=interpret, groups=groups)
     return _folded(lambda *args: _loop_lanes_call(*args, **kw))
 
 
-def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, lanes: int = LANES, interpret=None):
+def _check_groups(groups):
+    if not (isinstance(groups, int) and groups >= 1):
+        from mjx_loco.common import UsageError
+        raise UsageError(f"groups={groups!r}; must be an int >= 1")
+    return groups
+
+
+def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, lanes: int = LANES, interpret=None,
+              groups: int = 1):
     """fused.loop_call's contract, one QP per thread: `settings.iters` ADMM iterations with the
     proximal refresh every `prox_every` (no ρ updates) on admm._factor's products, S (B,m,m),
     Bt = L⁻¹Aᵀ (B,n,m), Linv (B,n,n), scaled q (B,n), b (B,n), z, y, rho_vec, ls, us (B,m),
-    σ (B,). Returns (z, y, y_prev, b)."""
+    σ (B,). Returns (z, y, y_prev, b). `groups`: lane groups per program, one after the other."""
     if interpret is None:
         from mjx_loco._compat import on_gpu
         interpret = not on_gpu()
-    f = _loop_fn(int(settings.iters), int(settings.prox_every), float(settings.alpha), int(lanes), bool(interpret))
+    f = _loop_fn(int(settings.iters), int(settings.prox_every), float(settings.alpha), int(lanes), bool(interpret),
+                 _check_groups(groups))
     return f(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig)
+
+
+# ------------------------------------------------------------------------------------------
+# The whole factor and the iterations in lane layout (QPSettings.triangular="lanes" together
+# with loop="lanes").
+#
+# Why: with only L⁻¹ in a lanes kernel, every product still crosses layouts: K goes to lane
+# layout and L⁻¹ back, XLA forms L⁻¹Aᵀ and S, and the loop kernel moves S, L⁻¹Aᵀ and L⁻¹ to lane
+# layout again. At the controller's size (n 38, m 42) those moves are ~1.5 kB... 6 kB per QP each,
+# ~18 ns per QP of HBM traffic in all by the count (BENCHMARKS.md, session 16), next to the
+# ~100 ns per QP that 10M QPs/s allows. Here one kernel takes K's lower triangle and A in lane
+# layout and writes L⁻¹ (packed), L⁻¹Aᵀ, S (packed) and b = L⁻¹(q - σx_c); the loop kernel reads
+# them as they are and writes x̃, so nothing goes back to the batch-major layout but z, y, y_prev
+# and x̃.
+
+def _factor_kernel(k_ref, a_ref, dk_ref, r_ref, x_ref, bt_ref, s_ref, b_ref, bad_ref, *, n, m, block):
+    """K's lower triangle (packed), A (m, n) row-major, √diag fallback dK (n), r = q - σx_c (n), one
+    row per entry. Writes L⁻¹ packed, L⁻¹Aᵀ (n, m) row-major, S = (L⁻¹Aᵀ)ᵀ(L⁻¹Aᵀ) packed,
+    b = L⁻¹ r, and bad (1.0 where L⁻¹ had a non-finite entry; L⁻¹ is then diag(1/dK), as
+    admm._factor replaces it)."""
+    ok = []
+
+    def emit(i, j, v):
+        if i >= j:
+            x_ref[_tri(i, j), :] = v
+            ok.append(jnp.isfinite(v))
+
+    _chol_inv_columns(lambda i, j: k_ref[_tri(i, j), :], n, emit)
+    good = ok[0]
+    for f in ok[1:]:
+        good = good & f
+    bad = jnp.logical_not(good)
+    bad_ref[0, :] = bad.astype(jnp.float32)
+    for i in range(n):                 # the fallback factor where this one failed
+        for j in range(i + 1):
+            fb = 1.0 / dk_ref[i, :] if i == j else jnp.zeros_like(dk_ref[i, :])
+            x_ref[_tri(i, j), :] = jnp.where(bad, fb, x_ref[_tri(i, j), :])
+
+    def X(i, j):
+        return x_ref[_tri(i, j), :]
+
+    r = [r_ref[i, :] for i in range(n)]
+    for k in range(n):                 # b = L⁻¹ r
+        s = X(k, 0) * r[0]
+        for i in range(1, k + 1):
+            s = s + X(k, i) * r[i]
+        b_ref[k, :] = s
+    # L⁻¹Aᵀ[i, k] = Σ_{j<=i} L⁻¹[i, j] A[k, j]: `block` rows of L⁻¹ held, a loop over A's rows k
+    # (one load of A[k, j] serves `block` products)
+    for i0 in range(0, n, block):
+        rows = range(i0, min(i0 + block, n))
+        xr = {i: [X(i, j) for j in range(i + 1)] for i in rows}
+
+        def bt_body(k, c, rows=rows, xr=xr):
+            a = [a_ref[k * n + j, :] for j in range(rows[-1] + 1)]
+            for i in rows:
+                t = xr[i][0] * a[0]
+                for j in range(1, i + 1):
+                    t = t + xr[i][j] * a[j]
+                bt_ref[i * m + k, :] = t
+            return c
+
+        jax.lax.fori_loop(0, m, bt_body, 0)
+    # S[i, j] = Σ_k L⁻¹Aᵀ[k, i] L⁻¹Aᵀ[k, j], j <= i: `block` columns i held, a loop over j below
+    # the block, the block's own triangle unrolled
+    for i0 in range(0, m, block):
+        rows = range(i0, min(i0 + block, m))
+        ci = {i: [bt_ref[k * m + i, :] for k in range(n)] for i in rows}
+
+        def dot(i, cj):
+            t = ci[i][0] * cj[0]
+            for k in range(1, n):
+                t = t + ci[i][k] * cj[k]
+            return t
+
+        def s_body(j, c, rows=rows, dot=dot):
+            cj = [bt_ref[k * m + j, :] for k in range(n)]
+            for i in rows:
+                s_ref[i * (i + 1) // 2 + j, :] = dot(i, cj)
+            return c
+
+        if i0:
+            jax.lax.fori_loop(0, i0, s_body, 0)
+        for i in rows:
+            for j in range(i0, i + 1):
+                s_ref[_tri(i, j), :] = dot(i, ci[j])
+
+
+FACTOR_BLOCK = 4      # rows of L⁻¹ (columns of L⁻¹Aᵀ) a thread holds per pass in _factor_kernel
+
+
+def _factor_t(Kp, At, dKt, rt, *, n, m, lanes, interpret, block=FACTOR_BLOCK):
+    from jax.experimental import pallas as pl
+
+    Bp = Kp.shape[-1]
+    f32 = jnp.float32
+    nt, mt = n * (n + 1) // 2, m * (m + 1) // 2
+    spec = lambda k: pl.BlockSpec((k, lanes), lambda i: (0, i))     # noqa: E731
+    outs = (nt, n * m, mt, n, 1)
+    return pl.pallas_call(
+        functools.partial(_factor_kernel, n=n, m=m, block=block),
+        out_shape=tuple(jax.ShapeDtypeStruct((k, Bp), f32) for k in outs),
+        grid=(Bp // lanes,),
+        in_specs=[spec(a.shape[0]) for a in (Kp, At, dKt, rt)],
+        out_specs=tuple(spec(k) for k in outs),
+        interpret=interpret,
+        name="mjx_loco_qp_factor_lanes",
+        **_compiler_kw(lanes, interpret),
+    )(Kp, At, dKt, rt)
+
+
+def _core_flat(K, A, dK, r, qs, z, y, rho_vec, ls, us, sig, *, iters, prox_every, alpha, lanes, interpret, groups):
+    Bn, n = qs.shape
+    m = ls.shape[-1]
+    Bp = -(-Bn // (lanes * groups)) * lanes * groups
+    # padded lanes: K = 0 fails the factor, so L⁻¹ = diag(1/dK) = I there; A = 0 (so S = 0) and
+    # free rows (ρ = 1, bounds ±1) keep them finite
+    Xt, Btt, St, bt, badt = _factor_t(_T(_packed(K), Bp), _T(A, Bp), _T(dK, Bp, 1.0), _T(r, Bp), n=n, m=m, lanes=lanes,
+                                      interpret=interpret)
+    out = _loop_t(St, Btt, Xt, _T(qs, Bp), bt, _T(z, Bp), _T(y, Bp), _T(rho_vec, Bp, 1.0), _T(ls, Bp, -1.0),
+                  _T(us, Bp, 1.0), _T(sig[:, None], Bp), n=n, m=m, iters=iters, prox_every=prox_every,
+                  alpha=alpha, lanes=lanes, interpret=interpret, groups=groups)
+    zo, yo, ypo, _, xo = (o.T[:Bn] for o in out)
+    return zo, yo, ypo, xo, badt[0, :Bn] > 0.5
+
+
+@functools.lru_cache(maxsize=None)
+def _core_fn(iters: int, prox_every: int, alpha: float, lanes: int, interpret: bool, groups: int):
+    kw = dict(iters=iters, prox_every=prox_every, alpha=alpha, lanes=lanes, interpret=interpret, groups=groups)
+    return _folded(lambda *args: _core_flat(*args, **kw))
+
+
+def factor_and_loop(K, A, dK, r, qs, z, y, rho_vec, ls, us, sig, settings, lanes: int = LANES, interpret=None,
+                    groups: int = 1):
+    """admm._solve_flat's factorisation and iterations in two lanes kernels (the layout is kept
+    between them). K = P + σI + Aᵀdiag(ρ)A (B,n,n), A (B,m,n), the fallback diagonal dK (B,n),
+    r = q_eff = q - σx_c (B,n), scaled q (B,n), z, y, rho_vec, ls, us (B,m), σ (B,).
+    Returns (z, y, y_prev, x̃, bad): the last iterates, x̃ = K⁻¹(Aᵀ(ρz - y) - q_eff) as
+    admm._x_from_w, and bad (B,) where the factor failed and diag(1/dK) stood in for L⁻¹.
+    `groups`: the loop kernel's lane groups per program (loop_call)."""
+    if interpret is None:
+        from mjx_loco._compat import on_gpu
+        interpret = not on_gpu()
+    f = _core_fn(int(settings.iters), int(settings.prox_every), float(settings.alpha), int(lanes), bool(interpret),
+                 _check_groups(groups))
+    return f(K, A, dK, r, qs, z, y, rho_vec, ls, us, sig)
