@@ -43,8 +43,10 @@ setting with both (`controller_setting_*_loop_lanes_lanes`).
 Session 16 adds the whole factor in one lanes kernel (L⁻¹, L⁻¹Aᵀ, S and b; qp/lanes.py
 _factor_t) on operands already in lane layout (`lanes_factor_kernel_lane_layout`) and with the
 moves from K and A (`lanes_factor_from_K_with_layout_moves`), against alt_chol + form_S; and the
-factor with the iterations, the layout kept between them (`lanes_factor_and_loop_*`,
-lanes.factor_and_loop), against those + admm_loop_*_kernel_sym_w2. Since then
+factor forming K itself from P, A and ρ (`lanes_factor_forming_K_from_P_A`, against form_K +
+alt_chol + form_S); the factor with the iterations, the layout kept between them
+(`lanes_factor_and_loop_*[_g4]`, lanes.factor_and_loop, K formed in the kernel), against those +
+admm_loop_*_kernel_sym_w2; and the loop with g lane groups per program (`admm_loop_*_lanes_w32_gG`). Since then
 `controller_setting_*_loop_lanes_lanes` runs factor_and_loop (admm.solve picks it for that pair).
 """
 from __future__ import annotations
@@ -99,7 +101,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=50)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--out", default=None)
-    ap.add_argument("--only", default="", help="comma-separated substrings: time only the rows whose name has one")
+    ap.add_argument("--only", default="", help="comma-separated substrings: time only the rows whose name has one "
+                                             "(an entry ending in $ matches a whole name)")
     a = ap.parse_args(argv)
     for k in ("batch", "n", "m", "iters", "reps"):
         if getattr(a, k) < 1:
@@ -190,9 +193,15 @@ def main(argv=None):
     lanes_fac = jax.jit(lambda K, A, dK, r: lanes._factor_t(
         lanes._T(lanes._packed(K), Bp), lanes._T(A, Bp), lanes._T(dK, Bp), lanes._T(r, Bp), n=n, m=m, lanes=32,
         interpret=interp))
+    # with K formed in the kernel too (form_k: P, A, ρ in; the layout moves of P and A outside),
+    # against form_K + alt_chol + form_S
+    lanes_fack = jax.jit(lambda P, A, q: lanes._factor_t(
+        lanes._T(lanes._packed(P), Bp), lanes._T(A, Bp), lanes._T(rho_vec, Bp), lanes._T(q, Bp),
+        lanes._T(jnp.zeros_like(q), Bp), n=n, m=m, lanes=32, interpret=interp, form_k=True, sigma=1e-6,
+        max_cond=1e6))
     st_l = dataclasses.replace(st, loop="lanes", triangular="lanes")
-    lanes_fl = jax.jit(lambda K, A, dK, q, z, y: lanes.factor_and_loop(K, A, dK, q, q, z, y, rho_vec, lo, hi,
-                                                                     F.sig, st_l)[:2])
+    lanes_fl = {g: jax.jit(lambda P, A, q, z, y, g=g: lanes.factor_and_loop(
+        P, A, rho_vec, q, jnp.zeros_like(q), z, y, lo, hi, st_l, 1e6, groups=g)[:2]) for g in (1, 4)}
     # "loop_lanes_lanes": admm.solve runs lanes.factor_and_loop for this pair
     ctrl_fns["loop_lanes_lanes"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, loop="lanes", triangular="lanes"), warm=w).x)
@@ -218,13 +227,16 @@ def main(argv=None):
                            ("lanes_chol_inv_and_LinvAt_from_K", lanes_at, (K, As)),
                            ("lanes_factor_kernel_lane_layout", lanes_fac_t, lane_ops),
                            ("lanes_factor_from_K_with_layout_moves", lanes_fac, (K, As, dK, qs)),
-                           (f"lanes_factor_and_loop_{a.iters}", lanes_fl, (K, As, dK, qs, z0, y0)),
+                           ("lanes_factor_forming_K_from_P_A", lanes_fack, (Ps, As, qs)),
+                           *((f"lanes_factor_and_loop_{a.iters}" + (f"_g{g}" if g > 1 else ""), fn,
+                              (Ps, As, qs, z0, y0)) for g, fn in lanes_fl.items()),
                            *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
                              for (k, t) in whole),
                            *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
                              for lp, fn in ctrl_fns.items()),
                            ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev))):
-        if a.only and not any(k.strip() and k.strip() in name for k in a.only.split(",")):
+        if a.only and not any((name == k[:-1]) if k.endswith("$") else (k and k in name)
+                              for k in (k.strip() for k in a.only.split(","))):
             continue
         try:
             med, first = timed(fn, *args, reps=a.reps)

@@ -202,18 +202,50 @@ def test_factor_kernel_matches_float64_and_replaces_a_failed_factor():
     np.testing.assert_array_equal(np.asarray(badt)[0, :B] > 0.5, np.arange(B) == 3)
 
 
-def test_factor_and_loop_under_vmap_is_two_kernels_over_every_env():
-    rng = np.random.default_rng(8)
-    B, n, m = 40, 5, 7
+def test_factor_kernel_forms_K_as_the_xla_factor_does():
+    """form_k: K = P + σI + Aᵀdiag(ρ)A with σ raised to ‖K‖∞/max_cond (admm._k_matrix) inside the
+    kernel. 33 QPs, n 7, m 10; max_cond 50 raises σ on every QP, so a wrong Gershgorin sum moves
+    σ, K and every product. Compared with admm._k_matrix's σ and K and float64's L⁻¹, S, b."""
+    from mjx_loco.qp import admm
+    rng = np.random.default_rng(9)
+    B, n, m = 33, 7, 10
+    P = _spd(rng, B, n)
+    A = rng.normal(size=(B, m, n)).astype(np.float32)
+    rv = rng.uniform(0.01, 10.0, size=(B, m)).astype(np.float32)
+    q, xc = (rng.normal(size=(B, n)).astype(np.float32) for _ in range(2))
+    K, sig, _ = admm._k_matrix(P, A, rv, 1e-6, 50.0)
+    K, sig = np.asarray(K, np.float64), np.asarray(sig)
+    assert np.all(sig > 1e-3)                       # max_cond binds
+    T = lambda a, v=0.0: lanes._T(np.asarray(a), 64, v)     # noqa: E731
+    Xt, Btt, St, bt, badt, sigt, Kt = lanes._factor_t(
+        T(lanes._packed(P)), T(A), T(rv, 1.0), T(q), T(xc), n=n, m=m, lanes=32, interpret=True, form_k=True,
+        sigma=1e-6, max_cond=50.0)
+    rel = lambda a, b: np.abs(a - b).max() / np.abs(b).max()      # noqa: E731
+    assert rel(np.asarray(sigt)[0, :B], sig) < 1e-5
+    rows, cols = np.tril_indices(n)
+    assert rel(np.asarray(Kt).T[:B], K[:, rows, cols] - np.where(rows == cols, sig[:, None], 0.0)) < 1e-5
+    ref = np.linalg.inv(np.linalg.cholesky(K))
+    Bt_ref = ref @ np.swapaxes(A, 1, 2)
+    mr, mc = np.tril_indices(m)
+    assert rel(np.asarray(Xt).T[:B], ref[:, rows, cols]) < 1e-5
+    assert rel(np.asarray(St).T[:B], (np.swapaxes(Bt_ref, 1, 2) @ Bt_ref)[:, mr, mc]) < 1e-5
+    assert rel(np.asarray(bt).T[:B], np.einsum("bij,bj->bi", ref, q - sig[:, None] * xc)) < 1e-5
+    assert not np.any(np.asarray(badt)[0, :B] > 0.5)
+
+
+def _core_inputs(rng, B, n, m):
     S, Bt, Li, qs, b, z, y, rv, ls, us, sig = _loop_inputs(rng, B, n, m)
     P = _spd(rng, B, n)
     A = rng.normal(size=(B, m, n)).astype(np.float32)
-    K = P + np.einsum("bki,bk,bkj->bij", A, rv, A) + 1e-3 * np.eye(n, dtype=np.float32)
-    dK = np.sqrt(np.diagonal(K, axis1=1, axis2=2))
+    xc = rng.normal(size=(B, n)).astype(np.float32)
+    return P, A, rv, qs, xc, z, y, ls, us
+
+
+def test_factor_and_loop_under_vmap_is_two_kernels_over_every_env():
+    args = _core_inputs(np.random.default_rng(8), 40, 5, 7)
     st = QPSettings.warm(9, prox_every=4, loop="lanes", triangular="lanes")
-    args = (K, A, dK, qs, qs, z, y, rv, ls, us, sig)
-    flat = lanes.factor_and_loop(*args, st)
-    one = lambda *a: [o[0] for o in lanes.factor_and_loop(*(x[None] for x in a), st)]    # noqa: E731
+    flat = lanes.factor_and_loop(*args, st, 1e6)
+    one = lambda *a: [o[0] for o in lanes.factor_and_loop(*(x[None] for x in a), st, 1e6)]    # noqa: E731
     for o, v in zip(flat, jax.jit(jax.vmap(one))(*args)):
         np.testing.assert_array_equal(np.asarray(o), np.asarray(v))
     jaxpr = str(jax.make_jaxpr(jax.vmap(one))(*args))
@@ -222,15 +254,15 @@ def test_factor_and_loop_under_vmap_is_two_kernels_over_every_env():
 
 
 def test_factor_and_loop_kernels_lower_to_triton(lower_triton):
-    """factor_and_loop compiled for CUDA under jax.vmap: the factor kernel's loops with dynamic
-    row indices (n 9, m 11: partial blocks of 4) and the loop kernel with its x̃ output lower, and
+    """factor_and_loop compiled for CUDA under jax.vmap: the factor kernel (K formed inside, loops
+    with dynamic row indices; n 9, m 11: partial blocks of 4) and the loop kernel with its x̃ output lower, and
     MLIR verifies both modules. The op types do not depend on the size; the Cholesky at the
     controller's n 38 is test_kernel_lowers_to_triton_at_the_controllers_size's."""
     st = QPSettings.warm(20, loop="lanes", triangular="lanes", prox_every=7)
     n, m, B = 9, 11, 64
 
     def one(*a):
-        return [o[0] for o in lanes.factor_and_loop(*(x[None] for x in a), st, interpret=False)]
+        return [o[0] for o in lanes.factor_and_loop(*(x[None] for x in a), st, 1e6, interpret=False)]
 
-    shapes = [(B, n, n), (B, m, n), (B, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
+    shapes = [(B, n, n), (B, m, n), (B, m), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m)]
     assert lower_triton(one, shapes) == [True, True]

@@ -35,7 +35,8 @@ the warm settings with only the ADMM iterations as one Pallas kernel per QP (QPS
 since session 9), i.e. the "loopk" row, and XLA's loop elsewhere ("warm"); EnvConfig.with_qp(
 backend=..., loop=...) changes it. With --lanes, "loopk-lchol" is the loopk row with L⁻¹ from
 qp/lanes.py (QPSettings.triangular="lanes", one QP per GPU thread) and "lanes" has the iterations
-there too (loop="lanes").
+there too (loop="lanes"; since session 16 K, the factor and the iterations in two lanes kernels,
+lanes.factor_and_loop); "lanes-g4" is that with 4 lane groups per program (QPSettings.lane_groups).
 
 The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
 few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the
@@ -351,6 +352,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
         base_l = next(iter(loop_s.values()))
         loop_s["loopk-lchol"] = dataclasses.replace(base_l, triangular="lanes").validate()
         loop_s["lanes"] = dataclasses.replace(base_l, triangular="lanes", loop="lanes").validate()
+        loop_s["lanes-g4"] = dataclasses.replace(loop_s["lanes"], lane_groups=4).validate()
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),

@@ -187,6 +187,9 @@ class QPSettings:
     # the controller's setting sets 2 (control.tsid.controller_qp_settings; session 10, bench.qp
     # loopk-* rows, 2.68M-3.36M QPs/s at 2 warps against 2.31M-2.57M at 16, H100).
     pallas_warps: int = 16
+    # loop="lanes" (qp/lanes.py): lane groups of 32 QPs per program, run one after the other (speed
+    # only; lanes._grouped says why). Not yet timed on a GPU when written (session 16).
+    lane_groups: int = 1
 
     @staticmethod
     def warm(iters: int = 25, **kw) -> "QPSettings":
@@ -246,6 +249,8 @@ class QPSettings:
         if self.loop in ("pallas", "lanes") and any(k < self.iters for k in self.rho_updates):
             bad(f"QPSettings.loop='{self.loop}' runs no ρ update; got rho_updates={self.rho_updates!r} within "
                 f"iters={self.iters} (use rho_updates=(), as QPSettings.warm does, or loop='auto')")
+        if not (isinstance(self.lane_groups, int) and self.lane_groups >= 1):
+            bad(f"QPSettings.lane_groups={self.lane_groups!r}; must be an int >= 1")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
         if self.backend == "pallas":
@@ -610,7 +615,8 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
     rest = segs[1:]
     if segs and _use_loop_kernel(settings, dtype, bounds):
         from mjx_loco.qp import fused, lanes
-        call = lanes.loop_call if settings.loop == "lanes" else fused.loop_call
+        call = functools.partial(lanes.loop_call, groups=settings.lane_groups) if settings.loop == "lanes" \
+            else fused.loop_call
         z, y, y_prev, b = call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
         F = F.replace(b=b)
         rest = []
@@ -706,9 +712,8 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         from mjx_loco.qp import lanes
         if dtype != jnp.float32:
             raise UsageError(f"QPSettings.triangular='lanes' needs float32; got {dtype} (use 'blocked_chol')")
-        K, sig, dK = _k_matrix(Ps, As, rho_vec, settings.sigma, _max_cond(settings, dtype))
-        z, y, y_prev, xs, fbad = lanes.factor_and_loop(K, As, dK, qs - sig[:, None] * xc, qs, z, y, rho_vec,
-                                                       ls, us, sig, settings)
+        z, y, y_prev, xs, fbad = lanes.factor_and_loop(Ps, As, rho_vec, qs, xc, z, y, ls, us, settings,
+                                                       _max_cond(settings, dtype), groups=settings.lane_groups)
     else:
         xs, z, y, y_prev, rho, fbad = _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec,
                                                      is_eq, is_free, segs, bounds, settings)

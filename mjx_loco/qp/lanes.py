@@ -386,11 +386,79 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, lanes: i
 # them as they are and writes x̃, so nothing goes back to the batch-major layout but z, y, y_prev
 # and x̃.
 
-def _factor_kernel(k_ref, a_ref, dk_ref, r_ref, x_ref, bt_ref, s_ref, b_ref, bad_ref, *, n, m, block):
-    """K's lower triangle (packed), A (m, n) row-major, √diag fallback dK (n), r = q - σx_c (n), one
-    row per entry. Writes L⁻¹ packed, L⁻¹Aᵀ (n, m) row-major, S = (L⁻¹Aᵀ)ᵀ(L⁻¹Aᵀ) packed,
-    b = L⁻¹ r, and bad (1.0 where L⁻¹ had a non-finite entry; L⁻¹ is then diag(1/dK), as
-    admm._factor replaces it)."""
+def _gram(load, n_out, n_sum, store, block, weight=None):
+    """G[i, j] = Σ_k w_k M[k, i] M[k, j] for j <= i < n_out, k < n_sum, one thread's QP: `load(k, i)`
+    loads M[k, i] (i may be traced), `store(i, j, v)` stores G[i, j] (j may be traced). `block`
+    columns i are held while a loop runs over the columns j below them (one load of M[k, j] serves
+    `block` products); the block's own triangle is unrolled."""
+    for i0 in range(0, n_out, block):
+        rows = range(i0, min(i0 + block, n_out))
+        raw = {i: [load(k, i) for k in range(n_sum)] for i in rows}
+        held = raw if weight is None else {i: [w * v for w, v in zip(weight, raw[i])] for i in rows}
+
+        def dot(i, cj, held=held):
+            t = held[i][0] * cj[0]
+            for k in range(1, n_sum):
+                t = t + held[i][k] * cj[k]
+            return t
+
+        def body(j, c, rows=rows, dot=dot):
+            cj = [load(k, j) for k in range(n_sum)]
+            for i in rows:
+                store(i, j, dot(i, cj))
+            return c
+
+        if i0:
+            jax.lax.fori_loop(0, i0, body, 0)
+        for i in rows:
+            for j in range(i0, i + 1):
+                store(i, j, dot(i, raw[j]))
+
+
+def _factor_kernel(*refs, n, m, block, form_k, sigma=None, max_cond=None):
+    """One thread's QP, one row per entry (packed = lower triangle in _tri order, A (m, n)
+    row-major). Inputs: form_k False: K packed, A, the fallback diagonal dK (n), r = q - σx_c (n);
+    form_k True: P packed, A, ρ (m), q (n), x_c (n), and K = P + σI + Aᵀdiag(ρ)A is formed here
+    with σ and dK as admm._k_matrix does. Writes L⁻¹ packed, L⁻¹Aᵀ (n, m) row-major,
+    S = (L⁻¹Aᵀ)ᵀ(L⁻¹Aᵀ) packed, b = L⁻¹ r and bad (1.0 where L⁻¹ had a non-finite entry; L⁻¹ is
+    then diag(1/dK), as admm._factor replaces it); form_k True also σ (1) and K packed."""
+    tri = lambda i, j: i * (i + 1) // 2 + j        # noqa: E731  (i >= j; j may be traced)
+    if form_k:
+        p_ref, a_ref, rv_ref, q_ref, xc_ref, x_ref, bt_ref, s_ref, b_ref, bad_ref, sig_ref, k_ref = refs
+        rho = [rv_ref[k, :] for k in range(m)]
+
+        def store_k(i, j, v):
+            k_ref[tri(i, j), :] = p_ref[tri(i, j), :] + v
+
+        _gram(lambda k, i: a_ref[k * n + i, :], n, m, store_k, block, weight=rho)
+        rows = [None] * n              # Gershgorin: ‖K0‖∞ from the row sums of |K0|
+        for i in range(n):
+            for j in range(i + 1):
+                v = jnp.abs(k_ref[_tri(i, j), :])
+                rows[i] = v if rows[i] is None else rows[i] + v
+                if j != i:
+                    rows[j] = rows[j] + v
+        kmax = rows[0]
+        for v in rows[1:]:
+            kmax = jnp.maximum(kmax, v)
+        sig = jnp.maximum(sigma, kmax / max_cond)
+        sig = jnp.where(jnp.isfinite(sig), sig, sigma)
+        sig_ref[0, :] = sig
+
+        def kval(i, j):
+            v = k_ref[_tri(i, j), :]
+            return v + sig if i == j else v
+
+        dk = []
+        for i in range(n):
+            d = jnp.sqrt(jnp.maximum(jnp.abs(kval(i, i)), sig))
+            dk.append(jnp.where(jnp.isfinite(d), d, 1.0))
+        r = [q_ref[i, :] - sig * xc_ref[i, :] for i in range(n)]
+    else:
+        k_ref, a_ref, dk_ref, r_ref, x_ref, bt_ref, s_ref, b_ref, bad_ref = refs
+        kval = lambda i, j: k_ref[_tri(i, j), :]    # noqa: E731
+        dk = [dk_ref[i, :] for i in range(n)]
+        r = [r_ref[i, :] for i in range(n)]
     ok = []
 
     def emit(i, j, v):
@@ -398,7 +466,7 @@ def _factor_kernel(k_ref, a_ref, dk_ref, r_ref, x_ref, bt_ref, s_ref, b_ref, bad
             x_ref[_tri(i, j), :] = v
             ok.append(jnp.isfinite(v))
 
-    _chol_inv_columns(lambda i, j: k_ref[_tri(i, j), :], n, emit)
+    _chol_inv_columns(kval, n, emit)
     good = ok[0]
     for f in ok[1:]:
         good = good & f
@@ -406,13 +474,12 @@ def _factor_kernel(k_ref, a_ref, dk_ref, r_ref, x_ref, bt_ref, s_ref, b_ref, bad
     bad_ref[0, :] = bad.astype(jnp.float32)
     for i in range(n):                 # the fallback factor where this one failed
         for j in range(i + 1):
-            fb = 1.0 / dk_ref[i, :] if i == j else jnp.zeros_like(dk_ref[i, :])
+            fb = 1.0 / dk[i] if i == j else jnp.zeros_like(dk[i])
             x_ref[_tri(i, j), :] = jnp.where(bad, fb, x_ref[_tri(i, j), :])
 
     def X(i, j):
         return x_ref[_tri(i, j), :]
 
-    r = [r_ref[i, :] for i in range(n)]
     for k in range(n):                 # b = L⁻¹ r
         s = X(k, 0) * r[0]
         for i in range(1, k + 1):
@@ -434,86 +501,78 @@ def _factor_kernel(k_ref, a_ref, dk_ref, r_ref, x_ref, bt_ref, s_ref, b_ref, bad
             return c
 
         jax.lax.fori_loop(0, m, bt_body, 0)
-    # S[i, j] = Σ_k L⁻¹Aᵀ[k, i] L⁻¹Aᵀ[k, j], j <= i: `block` columns i held, a loop over j below
-    # the block, the block's own triangle unrolled
-    for i0 in range(0, m, block):
-        rows = range(i0, min(i0 + block, m))
-        ci = {i: [bt_ref[k * m + i, :] for k in range(n)] for i in rows}
 
-        def dot(i, cj):
-            t = ci[i][0] * cj[0]
-            for k in range(1, n):
-                t = t + ci[i][k] * cj[k]
-            return t
+    def store_s(i, j, v):
+        s_ref[tri(i, j), :] = v
 
-        def s_body(j, c, rows=rows, dot=dot):
-            cj = [bt_ref[k * m + j, :] for k in range(n)]
-            for i in rows:
-                s_ref[i * (i + 1) // 2 + j, :] = dot(i, cj)
-            return c
-
-        if i0:
-            jax.lax.fori_loop(0, i0, s_body, 0)
-        for i in rows:
-            for j in range(i0, i + 1):
-                s_ref[_tri(i, j), :] = dot(i, ci[j])
+    # S[i, j] = Σ_k L⁻¹Aᵀ[k, i] L⁻¹Aᵀ[k, j]
+    _gram(lambda k, i: bt_ref[k * m + i, :], m, n, store_s, block)
 
 
 FACTOR_BLOCK = 4      # rows of L⁻¹ (columns of L⁻¹Aᵀ) a thread holds per pass in _factor_kernel
 
 
-def _factor_t(Kp, At, dKt, rt, *, n, m, lanes, interpret, block=FACTOR_BLOCK):
+def _factor_t(*ops, n, m, lanes, interpret, block=FACTOR_BLOCK, form_k=False, sigma=None, max_cond=None):
+    """_factor_kernel on lane-layout operands (entries, Bp): (K packed, A, dK, r), or with form_k
+    (P packed, A, ρ, q, x_c). Returns (L⁻¹ packed, L⁻¹Aᵀ, S packed, b, bad) and with form_k also
+    (σ, K packed)."""
     from jax.experimental import pallas as pl
 
-    Bp = Kp.shape[-1]
+    Bp = ops[0].shape[-1]
     f32 = jnp.float32
     nt, mt = n * (n + 1) // 2, m * (m + 1) // 2
     spec = lambda k: pl.BlockSpec((k, lanes), lambda i: (0, i))     # noqa: E731
-    outs = (nt, n * m, mt, n, 1)
+    outs = (nt, n * m, mt, n, 1) + ((1, nt) if form_k else ())
+    kw = dict(sigma=float(sigma), max_cond=float(max_cond)) if form_k else {}
     return pl.pallas_call(
-        functools.partial(_factor_kernel, n=n, m=m, block=block),
+        functools.partial(_factor_kernel, n=n, m=m, block=block, form_k=form_k, **kw),
         out_shape=tuple(jax.ShapeDtypeStruct((k, Bp), f32) for k in outs),
         grid=(Bp // lanes,),
-        in_specs=[spec(a.shape[0]) for a in (Kp, At, dKt, rt)],
+        in_specs=[spec(a.shape[0]) for a in ops],
         out_specs=tuple(spec(k) for k in outs),
         interpret=interpret,
         name="mjx_loco_qp_factor_lanes",
         **_compiler_kw(lanes, interpret),
-    )(Kp, At, dKt, rt)
+    )(*ops)
 
 
-def _core_flat(K, A, dK, r, qs, z, y, rho_vec, ls, us, sig, *, iters, prox_every, alpha, lanes, interpret, groups):
+def _core_flat(P, A, rho_vec, qs, xc, z, y, ls, us, *, iters, prox_every, alpha, lanes, interpret, groups, sigma,
+               max_cond):
     Bn, n = qs.shape
     m = ls.shape[-1]
     Bp = -(-Bn // (lanes * groups)) * lanes * groups
-    # padded lanes: K = 0 fails the factor, so L⁻¹ = diag(1/dK) = I there; A = 0 (so S = 0) and
-    # free rows (ρ = 1, bounds ±1) keep them finite
-    Xt, Btt, St, bt, badt = _factor_t(_T(_packed(K), Bp), _T(A, Bp), _T(dK, Bp, 1.0), _T(r, Bp), n=n, m=m, lanes=lanes,
-                                      interpret=interpret)
+    # padded lanes: P = 0 and A = 0 give K = σI, ρ = 1, bounds ±1 (free rows): finite throughout
+    Xt, Btt, St, bt, badt, sigt, _ = _factor_t(
+        _T(_packed(P), Bp), _T(A, Bp), _T(rho_vec, Bp, 1.0), _T(qs, Bp), _T(xc, Bp), n=n, m=m, lanes=lanes,
+        interpret=interpret, form_k=True, sigma=sigma, max_cond=max_cond)
     out = _loop_t(St, Btt, Xt, _T(qs, Bp), bt, _T(z, Bp), _T(y, Bp), _T(rho_vec, Bp, 1.0), _T(ls, Bp, -1.0),
-                  _T(us, Bp, 1.0), _T(sig[:, None], Bp), n=n, m=m, iters=iters, prox_every=prox_every,
+                  _T(us, Bp, 1.0), sigt, n=n, m=m, iters=iters, prox_every=prox_every,
                   alpha=alpha, lanes=lanes, interpret=interpret, groups=groups)
     zo, yo, ypo, _, xo = (o.T[:Bn] for o in out)
     return zo, yo, ypo, xo, badt[0, :Bn] > 0.5
 
 
 @functools.lru_cache(maxsize=None)
-def _core_fn(iters: int, prox_every: int, alpha: float, lanes: int, interpret: bool, groups: int):
-    kw = dict(iters=iters, prox_every=prox_every, alpha=alpha, lanes=lanes, interpret=interpret, groups=groups)
+def _core_fn(iters: int, prox_every: int, alpha: float, lanes: int, interpret: bool, groups: int, sigma: float,
+             max_cond: float):
+    kw = dict(iters=iters, prox_every=prox_every, alpha=alpha, lanes=lanes, interpret=interpret, groups=groups,
+              sigma=sigma, max_cond=max_cond)
     return _folded(lambda *args: _core_flat(*args, **kw))
 
 
-def factor_and_loop(K, A, dK, r, qs, z, y, rho_vec, ls, us, sig, settings, lanes: int = LANES, interpret=None,
-                    groups: int = 1):
+def factor_and_loop(P, A, rho_vec, qs, xc, z, y, ls, us, settings, max_cond: float, lanes: int = LANES,
+                    interpret=None, groups: int = 1):
     """admm._solve_flat's factorisation and iterations in two lanes kernels (the layout is kept
-    between them). K = P + σI + Aᵀdiag(ρ)A (B,n,n), A (B,m,n), the fallback diagonal dK (B,n),
-    r = q_eff = q - σx_c (B,n), scaled q (B,n), z, y, rho_vec, ls, us (B,m), σ (B,).
-    Returns (z, y, y_prev, x̃, bad): the last iterates, x̃ = K⁻¹(Aᵀ(ρz - y) - q_eff) as
-    admm._x_from_w, and bad (B,) where the factor failed and diag(1/dK) stood in for L⁻¹.
-    `groups`: the loop kernel's lane groups per program (loop_call)."""
+    between them), on the scaled QP: P (B,n,n) symmetric, A (B,m,n), ρ (B,m), q (B,n), the
+    proximal centre x_c (B,n), z, y, ls, us (B,m). K = P + σI + Aᵀdiag(ρ)A is formed in the
+    factor kernel, σ raised per QP to ‖K‖∞/max_cond as admm._k_matrix does (σ_min =
+    settings.sigma). Returns (z, y, y_prev, x̃, bad): the last iterates,
+    x̃ = K⁻¹(Aᵀ(ρz - y) - q + σx_c) as admm._x_from_w, and bad (B,) where the factor failed and
+    diag(1/√diag K) stood in for L⁻¹. `groups`: the loop kernel's lane groups per program
+    (loop_call)."""
     if interpret is None:
         from mjx_loco._compat import on_gpu
         interpret = not on_gpu()
     f = _core_fn(int(settings.iters), int(settings.prox_every), float(settings.alpha), int(lanes), bool(interpret),
-                 _check_groups(groups))
-    return f(K, A, dK, r, qs, z, y, rho_vec, ls, us, sig)
+                 _check_groups(groups), float(settings.sigma), float(max_cond))
+    return f(P, A, rho_vec, qs, xc, z, y, ls, us)
