@@ -102,7 +102,8 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--out", default=None)
     ap.add_argument("--only", default="", help="comma-separated substrings: time only the rows whose name has one "
-                                             "(an entry ending in $ matches a whole name)")
+                                             "(an entry ending in $ matches a whole name; if all do, "
+                                             "the rows run in the order given)")
     a = ap.parse_args(argv)
     for k in ("batch", "n", "m", "iters", "reps"):
         if getattr(a, k) < 1:
@@ -205,6 +206,8 @@ def main(argv=None):
     # "loop_lanes_lanes": admm.solve runs lanes.factor_and_loop for this pair
     ctrl_fns["loop_lanes_lanes"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, loop="lanes", triangular="lanes"), warm=w).x)
+    ctrl_fns["loop_lanes_lanes_g4"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
+        P, q, A, l, u, dataclasses.replace(ctrl, loop="lanes", triangular="lanes", lane_groups=4), warm=w).x)
     ctrl_fns["loop_pallas_lanes_sym_w2"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, loop="pallas", triangular="lanes", matvec="symmetric",
                                            pallas_warps=2), warm=w).x)
@@ -213,30 +216,34 @@ def main(argv=None):
 
     rows = {}
     ruiz_old = jax.jit(lambda P, q, A: ruiz_rewriting(P, q, A, 10)[:3])
-    for name, fn, args in (("ruiz_10", ruiz, (P, q, A)), ("ruiz_10_rewriting_loop", ruiz_old, (P, q, A)),
-                           ("form_K", kform, (Ps, As, rho_vec)),
-                           ("cholesky", chol, (K,)), ("trsm_[At,I]", trsm, (L, As)), ("form_S", sform, (W,)),
-                           (f"admm_loop_{a.iters}", loop, (F, z0, y0)),
-                           (f"admm_loop_{a.iters}_kernel", loopk, (F, z0, y0)),
-                           (f"admm_loop_{a.iters}_kernel_sym_w2", loopk_s10, (F, z0, y0)),
-                           ("alt_blocked_Linv_and_LinvAt", blocked, (L, As)),
-                           ("alt_chol_inv_blocked_and_LinvAt_from_K", chol_blocked, (K, As)),
-                           *((f"lanes_chol_inv_w{w}", fn, (K,)) for w, fn in lanes_fns.items()),
-                           *((f"admm_loop_{a.iters}_lanes_w{w}" + (f"_g{g}" if g > 1 else ""), fn, (F, z0, y0))
-                             for (w, g), fn in lanes_loop.items()),
-                           ("lanes_chol_inv_and_LinvAt_from_K", lanes_at, (K, As)),
-                           ("lanes_factor_kernel_lane_layout", lanes_fac_t, lane_ops),
-                           ("lanes_factor_from_K_with_layout_moves", lanes_fac, (K, As, dK, qs)),
-                           ("lanes_factor_forming_K_from_P_A", lanes_fack, (Ps, As, qs)),
-                           *((f"lanes_factor_and_loop_{a.iters}" + (f"_g{g}" if g > 1 else ""), fn,
-                              (Ps, As, qs, z0, y0)) for g, fn in lanes_fl.items()),
-                           *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
-                             for (k, t) in whole),
-                           *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
-                             for lp, fn in ctrl_fns.items()),
-                           ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev))):
-        if a.only and not any((name == k[:-1]) if k.endswith("$") else (k and k in name)
-                              for k in (k.strip() for k in a.only.split(","))):
+    table = (("ruiz_10", ruiz, (P, q, A)), ("ruiz_10_rewriting_loop", ruiz_old, (P, q, A)),
+             ("form_K", kform, (Ps, As, rho_vec)),
+             ("cholesky", chol, (K,)), ("trsm_[At,I]", trsm, (L, As)), ("form_S", sform, (W,)),
+             (f"admm_loop_{a.iters}", loop, (F, z0, y0)),
+             (f"admm_loop_{a.iters}_kernel", loopk, (F, z0, y0)),
+             (f"admm_loop_{a.iters}_kernel_sym_w2", loopk_s10, (F, z0, y0)),
+             ("alt_blocked_Linv_and_LinvAt", blocked, (L, As)),
+             ("alt_chol_inv_blocked_and_LinvAt_from_K", chol_blocked, (K, As)),
+             *((f"lanes_chol_inv_w{w}", fn, (K,)) for w, fn in lanes_fns.items()),
+             *((f"admm_loop_{a.iters}_lanes_w{w}" + (f"_g{g}" if g > 1 else ""), fn, (F, z0, y0))
+               for (w, g), fn in lanes_loop.items()),
+             ("lanes_chol_inv_and_LinvAt_from_K", lanes_at, (K, As)),
+             ("lanes_factor_kernel_lane_layout", lanes_fac_t, lane_ops),
+             ("lanes_factor_from_K_with_layout_moves", lanes_fac, (K, As, dK, qs)),
+             ("lanes_factor_forming_K_from_P_A", lanes_fack, (Ps, As, qs)),
+             *((f"lanes_factor_and_loop_{a.iters}" + (f"_g{g}" if g > 1 else ""), fn,
+                (Ps, As, qs, z0, y0)) for g, fn in lanes_fl.items()),
+             *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
+               for (k, t) in whole),
+             *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
+               for lp, fn in ctrl_fns.items()),
+             ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev)))
+    only = [k.strip() for k in a.only.split(",") if k.strip()]
+    if only and all(k.endswith("$") for k in only):   # whole names: in the order given
+        by_name = {row[0]: row for row in table}
+        table = [by_name[k[:-1]] for k in only if k[:-1] in by_name]
+    for name, fn, args in table:
+        if only and not any((name == k[:-1]) if k.endswith("$") else k in name for k in only):
             continue
         try:
             med, first = timed(fn, *args, reps=a.reps)
@@ -264,7 +271,7 @@ def main(argv=None):
            "max_abs_diff_LinvAt": float(jnp.max(jnp.abs(Bt_b - W[..., :m]))),
            "max_abs_LinvAt": float(jnp.max(jnp.abs(W[..., :m])))}
     acc["max_abs_S"] = float(jnp.max(jnp.abs(S)))
-    if (not a.only or "lanes" in a.only) and "failed" not in rows.get("lanes_chol_inv_w32", {}):
+    if "ms" in rows.get("lanes_chol_inv_w32", {}):
         Linv_l = lanes_fns[32](K)
         acc["lanes_LinvKLinvT_minus_I"] = float(jnp.max(jnp.abs(
             jnp.einsum("bij,bjk,blk->bil", Linv_l, K, Linv_l, precision=HIGHEST) - eye)))
@@ -273,6 +280,16 @@ def main(argv=None):
         acc["lanes_factor_max_abs_diff_LinvAt"] = float(jnp.max(jnp.abs(Btt.T[:B].reshape(B, n, m) - W[..., :m])))
         acc["lanes_factor_max_abs_diff_S"] = float(jnp.max(jnp.abs(St.T[:B] - lanes._packed(S))))
         acc["lanes_factor_failed_QPs"] = int(jnp.sum(badt[0, :B] > 0.5))
+    # the controller's setting: x of each timed variant against the XLA-factor + loop-kernel row
+    base = "loop_pallas_blocked_chol_sym_w2"
+    if "ms" in rows.get(f"controller_setting_{a.iters}_{base}", {}):
+        x0 = ctrl_fns[base](P, q, A, lo, hi, prev)
+        for lp, fn in ctrl_fns.items():
+            if lp != base and "ms" in rows.get(f"controller_setting_{a.iters}_{lp}", {}):
+                x1 = fn(P, q, A, lo, hi, prev)
+                acc[f"controller_{lp}_max_rel_diff_x"] = float(jnp.max(
+                    jnp.max(jnp.abs(x1 - x0), -1) / jnp.maximum(1.0, jnp.max(jnp.abs(x0), -1))))
+                acc[f"controller_{lp}_nonfinite"] = int(jnp.sum(~jnp.all(jnp.isfinite(x1), -1)))
     print(json.dumps(acc))
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": B, "n": n, "m": m,
            "iters": a.iters, "reps": a.reps, "rows": rows, "accuracy": acc,
