@@ -238,6 +238,7 @@ def main(argv=None):
              *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
                for lp, fn in ctrl_fns.items()),
              ("controller_setting_1_blocked_chol", ctrl_1, (P, q, A, lo, hi, prev)))
+    ctrl_base = "loop_pallas_blocked_chol_sym_w2"
     only = [k.strip() for k in a.only.split(",") if k.strip()]
     if only and all(k.endswith("$") for k in only):   # whole names: in the order given
         by_name = {row[0]: row for row in table}
@@ -252,6 +253,14 @@ def main(argv=None):
             print(f"{name:30s} FAILED {rows[name]['failed']}", flush=True)
             continue
         rows[name] = {"ms": med * 1e3, "ns_per_qp": med / B * 1e9, "first_call_s": first}
+        # the controller's setting: x against the XLA-factor + loop-kernel row (timed before it)
+        lp = name[len(f"controller_setting_{a.iters}_"):]
+        if name.startswith(f"controller_setting_{a.iters}_") and lp != ctrl_base and lp in ctrl_fns \
+                and "ms" in rows.get(f"controller_setting_{a.iters}_{ctrl_base}", {}):
+            x0, x1 = ctrl_fns[ctrl_base](P, q, A, lo, hi, prev), fn(P, q, A, lo, hi, prev)
+            rows[name]["max_rel_diff_x_vs_" + ctrl_base] = float(jnp.max(
+                jnp.max(jnp.abs(x1 - x0), -1) / jnp.maximum(1.0, jnp.max(jnp.abs(x0), -1))))
+            rows[name]["nonfinite_x"] = int(jnp.sum(~jnp.all(jnp.isfinite(x1), -1)))
         print(f"{name:30s} {med * 1e3:9.3f} ms  {med / B * 1e9:8.1f} ns/QP  (first call {first:.2f} s)", flush=True)
         if a.out:   # partial results survive a timeout
             with open(a.out + ".partial", "w") as f:
@@ -280,16 +289,6 @@ def main(argv=None):
         acc["lanes_factor_max_abs_diff_LinvAt"] = float(jnp.max(jnp.abs(Btt.T[:B].reshape(B, n, m) - W[..., :m])))
         acc["lanes_factor_max_abs_diff_S"] = float(jnp.max(jnp.abs(St.T[:B] - lanes._packed(S))))
         acc["lanes_factor_failed_QPs"] = int(jnp.sum(badt[0, :B] > 0.5))
-    # the controller's setting: x of each timed variant against the XLA-factor + loop-kernel row
-    base = "loop_pallas_blocked_chol_sym_w2"
-    if "ms" in rows.get(f"controller_setting_{a.iters}_{base}", {}):
-        x0 = ctrl_fns[base](P, q, A, lo, hi, prev)
-        for lp, fn in ctrl_fns.items():
-            if lp != base and "ms" in rows.get(f"controller_setting_{a.iters}_{lp}", {}):
-                x1 = fn(P, q, A, lo, hi, prev)
-                acc[f"controller_{lp}_max_rel_diff_x"] = float(jnp.max(
-                    jnp.max(jnp.abs(x1 - x0), -1) / jnp.maximum(1.0, jnp.max(jnp.abs(x0), -1))))
-                acc[f"controller_{lp}_nonfinite"] = int(jnp.sum(~jnp.all(jnp.isfinite(x1), -1)))
     print(json.dumps(acc))
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": B, "n": n, "m": m,
            "iters": a.iters, "reps": a.reps, "rows": rows, "accuracy": acc,
