@@ -63,13 +63,11 @@ def test_solver_with_lanes_equals_blocked_chol_and_flags_a_bad_factor():
     ax = np.einsum("bij,bj->bi", A, rng.normal(size=(B, n)))
     l, u = (ax - 1).astype(np.float32), (ax + 1).astype(np.float32)
     a = solve(P, q, A, l, u, QPSettings.warm(60, triangular="blocked_chol"))
-    # L⁻¹ alone in lanes, and the factor and the iterations both there (lanes.factor_and_loop)
-    for st in (QPSettings.warm(60, triangular="lanes"), QPSettings.warm(60, triangular="lanes", loop="lanes")):
-        b = solve(P, q, A, l, u, st)
-        xa, xb = np.asarray(a.x), np.asarray(b.x)
-        assert np.abs(xa[:4] - xb[:4]).max() / max(1.0, np.abs(xa[:4]).max()) < 1e-4
-        assert np.asarray(b.flags)[4] & FLAG_FACTOR_FAILED and np.isfinite(xb).all()
-        np.testing.assert_array_equal(np.asarray(a.flags), np.asarray(b.flags))
+    b = solve(P, q, A, l, u, QPSettings.warm(60, triangular="lanes"))
+    xa, xb = np.asarray(a.x), np.asarray(b.x)
+    assert np.abs(xa[:4] - xb[:4]).max() / max(1.0, np.abs(xa[:4]).max()) < 1e-4
+    assert np.asarray(b.flags)[4] & FLAG_FACTOR_FAILED and np.isfinite(xb).all()
+    np.testing.assert_array_equal(np.asarray(a.flags), np.asarray(b.flags))
 
 
 def test_bad_settings():
@@ -135,16 +133,23 @@ def test_loop_matches_the_loop_kernel_and_vmap_folds():
 
 
 def test_solver_with_the_lanes_loop_equals_xla():
+    """Both lanes options (lanes.factor_and_loop: K, the factor and the iterations in lanes
+    kernels) against XLA's solver: the same x on convex QPs, and a non-convex P (QP 4) flagged
+    with finite output, as XLA flags it."""
+    from mjx_loco.qp.admm import FLAG_FACTOR_FAILED
     rng = np.random.default_rng(6)
-    n, m, B = 7, 10, 4
+    n, m, B = 7, 10, 5
     P = _spd(rng, B, n)
+    P[4] = -10 * P[4]
     q = rng.normal(size=(B, n)).astype(np.float32)
     A = rng.normal(size=(B, m, n)).astype(np.float32)
     ax = np.einsum("bij,bj->bi", A, rng.normal(size=(B, n)))
     l, u = (ax - 1).astype(np.float32), (ax + 1).astype(np.float32)
     a = solve(P, q, A, l, u, QPSettings.warm(30, prox_every=10))
     b = solve(P, q, A, l, u, QPSettings.warm(30, prox_every=10, loop="lanes", triangular="lanes"))
-    assert np.abs(np.asarray(a.x) - np.asarray(b.x)).max() / max(1.0, np.abs(np.asarray(a.x)).max()) < 1e-4
+    xa, xb = np.asarray(a.x), np.asarray(b.x)
+    assert np.abs(xa[:4] - xb[:4]).max() / max(1.0, np.abs(xa[:4]).max()) < 1e-4
+    assert np.asarray(b.flags)[4] & FLAG_FACTOR_FAILED and np.isfinite(xb).all()
     np.testing.assert_array_equal(np.asarray(a.flags), np.asarray(b.flags))
     with pytest.raises(UsageError, match="QPSettings.loop='lanes' runs no ρ update"):
         QPSettings(loop="lanes").validate()
