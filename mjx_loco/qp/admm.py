@@ -178,7 +178,8 @@ class QPSettings:
     # controller uses "auto" (control.tsid.controller_qp_settings). The solver's default stays
     # "xla" (the cold default's ρ updates need it). "lanes": the same iterations with one QP per
     # GPU thread (qp/lanes.py loop_call; float32, no ρ update; interpreted off the GPU, slow); not
-    # yet timed on a GPU when written (session 15).
+    # yet timed on a GPU when written (session 15). With triangular="lanes" too, K, the factor and
+    # the iterations run as two lanes kernels in one layout (lanes.factor_and_loop, session 16).
     loop: str = "xla"
     # Triton warps per program of the fused kernels (speed only). 16: on an H100, 16384 random
     # n 42 / m 58 QPs at 50 iterations, the whole-solve kernel (backend="pallas") ran at 0.31M,
