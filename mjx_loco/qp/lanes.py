@@ -381,10 +381,11 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, lanes: i
 # layout and L⁻¹ back, XLA forms L⁻¹Aᵀ and S, and the loop kernel moves S, L⁻¹Aᵀ and L⁻¹ to lane
 # layout again. At the controller's size (n 38, m 42) those moves are ~1.5 kB... 6 kB per QP each,
 # ~18 ns per QP of HBM traffic in all by the count (BENCHMARKS.md, session 16), next to the
-# ~100 ns per QP that 10M QPs/s allows. Here one kernel takes K's lower triangle and A in lane
-# layout and writes L⁻¹ (packed), L⁻¹Aᵀ, S (packed) and b = L⁻¹(q - σx_c); the loop kernel reads
-# them as they are and writes x̃, so nothing goes back to the batch-major layout but z, y, y_prev
-# and x̃.
+# ~100 ns per QP that 10M QPs/s allows. Here one kernel takes P's lower triangle, A and ρ in lane
+# layout, forms K (and σ, as admm._k_matrix) and writes L⁻¹ (packed), L⁻¹Aᵀ, S (packed) and
+# b = L⁻¹(q - σx_c); the loop kernel reads them as they are and writes x̃, so nothing goes back
+# to the batch-major layout but z, y, y_prev and x̃. (_factor_t without form_k takes K instead:
+# the probe's stage row.)
 
 def _gram(load, n_out, n_sum, store, block, weight=None):
     """G[i, j] = Σ_k w_k M[k, i] M[k, j] for j <= i < n_out, k < n_sum, one thread's QP: `load(k, i)`
