@@ -281,7 +281,9 @@ def test_with_qp_keeps_the_tick_solve_in_step():
     assert e.qp_tick == dataclasses.replace(e.qp, iters=c.qp_tick.iters) and e.qp_tick.scaling == 3
     assert c.with_qp(tick_iters=0).qp_tick is None
     assert c.with_qp(tick_iters=0).with_qp(tick_iters=120).qp_tick.iters == 120
-    for kw in ({"iters": -1}, {"tick_iters": -2}, {"backend": "cuda"}):
+    g = c.with_qp(loop="lanes", triangular="lanes", lane_groups=4)   # --qp-lane-groups: both solves
+    assert (g.qp.lane_groups, g.qp_tick.lane_groups, g.qp_tick.loop) == (4, 4, "lanes")
+    for kw in ({"iters": -1}, {"tick_iters": -2}, {"backend": "cuda"}, {"lane_groups": 0}):
         with pytest.raises(UsageError, match=str(next(iter(kw.values())))):
             c.with_qp(**kw)
 

@@ -349,10 +349,12 @@ def _main(argv: Sequence[str] | None = None) -> None:
                       base_l, matvec=mv, pallas_warps=base_l.pallas_warps if w is None else w).validate()
                   for tag, mv in forms for w in [None] + list(a.loop_warps)}
     if a.lanes and loop_s:   # one QP per GPU thread (qp/lanes.py): the factor's L⁻¹, then the loop too
+        # (timed in this order, the likeliest winner first: each lanes row compiles its own kernels)
         base_l = next(iter(loop_s.values()))
+        lanes_s = dataclasses.replace(base_l, triangular="lanes", loop="lanes").validate()
+        loop_s["lanes-g4"] = dataclasses.replace(lanes_s, lane_groups=4).validate()
+        loop_s["lanes"] = lanes_s
         loop_s["loopk-lchol"] = dataclasses.replace(base_l, triangular="lanes").validate()
-        loop_s["lanes"] = dataclasses.replace(base_l, triangular="lanes", loop="lanes").validate()
-        loop_s["lanes-g4"] = dataclasses.replace(loop_s["lanes"], lane_groups=4).validate()
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),
@@ -461,6 +463,10 @@ def _main(argv: Sequence[str] | None = None) -> None:
                 # the warm start alone (no iterations would give this error): how much the iterations add
                 row[key]["start_err_median"] = _stats(np.asarray(prev_sol.x)[keep], r_ref.x[keep],
                                                       np.zeros(len(keep), np.int32))["err_median"]
+                # after each row, so a run cut short by a time limit keeps what it timed
+                write_json(out / "qp_bench.partial.json", dict(result, partial_row=row))
+                print(f"batch {B}: {key} {row[key]['qps_per_s']:.3g} QPs/s, err median "
+                      f"{row[key]['err_median']:.1e} (first call {wfirst:.1f} s)", flush=True)
             for key, _ in [("cold", None)] + variants:
                 fl = result["floor_cold"] if key == "cold" else result["floor_warm"]
                 r = row[key]
