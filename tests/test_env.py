@@ -283,8 +283,10 @@ def test_with_qp_keeps_the_tick_solve_in_step():
     assert c.with_qp(tick_iters=0).with_qp(tick_iters=120).qp_tick.iters == 120
     g = c.with_qp(loop="lanes", triangular="lanes", lane_groups=4)   # --qp-lane-groups: both solves
     assert (g.qp.lane_groups, g.qp_tick.lane_groups, g.qp_tick.loop) == (4, 4, "lanes")
-    for kw in ({"iters": -1}, {"tick_iters": -2}, {"backend": "cuda"}, {"lane_groups": 0}):
-        with pytest.raises(UsageError, match=str(next(iter(kw.values())))):
+    for kw, msg in (({"iters": -1}, "qp iters -1 must be"), ({"tick_iters": -2}, "qp tick iters -2 must be"),
+                    ({"backend": "cuda"}, "qp backend 'cuda'; allowed"),
+                    ({"lane_groups": 0}, "lane_groups=0; must be an int >= 1")):
+        with pytest.raises(UsageError, match=msg):
             c.with_qp(**kw)
 
 

@@ -89,7 +89,7 @@ def _lanes_call(K, lanes: int, interpret: bool):
     Bp = -(-B // lanes) * lanes
     if Bp > B:   # identity padding keeps the padded lanes finite
         K = jnp.concatenate([K, jnp.broadcast_to(jnp.eye(n, dtype=K.dtype), (Bp - B, n, n))], axis=0)
-    Kt = K.reshape(Bp, n * n).T                                 # (n·n, Bp): the batch on the lanes
+    Kt = _T(K, Bp)                                              # (n·n, Bp): the batch on the lanes
     spec = pl.BlockSpec((n * n, lanes), lambda i: (0, i))
     kw = _compiler_kw(lanes, interpret)
     Xt = pl.pallas_call(
@@ -296,15 +296,12 @@ def _packed(M):
     return M[:, jnp.asarray(rows), jnp.asarray(cols)]
 
 
-def _pad_lanes(a, Bp, v=0.0):
-    """(B, ...) -> (Bp, ...) float32, padded lanes filled with v."""
-    a = a.astype(jnp.float32)
-    return jnp.pad(a, [(0, Bp - a.shape[0])] + [(0, 0)] * (a.ndim - 1), constant_values=v) if Bp > a.shape[0] else a
-
-
 def _T(a, Bp, v=0.0):
-    """(B, ...) -> (entries, Bp): the batch on the lane axis."""
-    return _pad_lanes(a, Bp, v).reshape(Bp, -1).T
+    """(B, ...) -> (entries, Bp) float32: the batch on the lane axis, padded lanes filled with v."""
+    a = a.astype(jnp.float32)
+    if Bp > a.shape[0]:
+        a = jnp.pad(a, [(0, Bp - a.shape[0])] + [(0, 0)] * (a.ndim - 1), constant_values=v)
+    return a.reshape(Bp, -1).T
 
 
 def _loop_t(St, Btt, Xt, qst, bt, zt, yt, rvt, lst, ust, sigt, *, n, m, iters, prox_every, alpha, lanes, interpret,
