@@ -85,7 +85,6 @@ def _lanes_call(K, lanes: int, interpret: bool):
     from jax.experimental import pallas as pl
 
     B, n, _ = K.shape
-    K = K.astype(jnp.float32)
     Bp = -(-B // lanes) * lanes
     if Bp > B:   # identity padding keeps the padded lanes finite
         K = jnp.concatenate([K, jnp.broadcast_to(jnp.eye(n, dtype=K.dtype), (Bp - B, n, n))], axis=0)
