@@ -1,0 +1,302 @@
+"""Compile the QP's Pallas-Triton kernels for an H100 on this host, with no GPU: Triton's compile
+time (and its slowest pass), then ptxas's registers and spills. A CPU check to run before
+spending device time on a kernel.
+
+    pip install triton                     # any env: Triton's wheel bundles LLVM and ptxas
+    python experiments/triton_offline.py [--kernels lanes,fused_loop] [--n 38] [--m 42]
+        [--groups 1,4] [--timeout 600] [--triton-python PATH] [--out DIR]
+
+Why (session 21): the lanes kernels (qp/lanes.py) had never run on a GPU, and their Triton
+modules only passed MLIR's verifier on the CPU. Compiled here with Triton 3.9, a straight chain
+of 100 row loads took 2.2 s in Triton's Coalesce pass and 400 loads 157 s (BENCHMARKS.md): that
+pass computes, for every load and store, the whole slice of operations connected to it
+(mlir::getSlice, each member's forward and backward slices), so its cost grows as (memory ops) ×
+(connected ops)², about the cube of a straight-line kernel's size. Kernels with thousands of
+unrolled loads then take hours to compile, on the device as here. This tool times it first.
+
+Steps: the kernels are lowered for CUDA in this process (jax's Pallas lowering, as the test
+`lower_triton` fixture does); each Triton module is written to DIR/<name>.ttir and compiled by
+`--triton-python` (default: this interpreter) in a subprocess with a time limit, for sm_90 with
+the kernel's warps; ptxas -v (Triton's bundled one, sm_90a) then reports registers and spills.
+The jax on the device bundles its own Triton build, so its times can differ; the growth is the
+pass's algorithm, not this build's. Results: DIR/triton_offline.json.
+
+Kernels (`--kernels`): `lanes` (lanes.factor_and_loop: the factor kernel and the loop kernel, at
+each of `--groups`), `lanes_chol` (lanes.chol_inv), `fused_loop` (qp/fused.py's loop kernel at
+the controller's setting: it compiles on the GPU in seconds, so it calibrates this host's times),
+`chain` (a straight chain of `--loads` row loads: the growth alone).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import time
+
+KERNELS = ("lanes", "lanes_chol", "fused_loop", "chain")
+
+# runs under --triton-python: compile one .ttir and report
+_COMPILE = r"""
+import json, os, re, subprocess, sys, time
+os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")
+os.environ["TRITON_ALWAYS_COMPILE"] = "1"
+os.environ["MLIR_ENABLE_TIMING"] = "1"
+import triton
+from triton.backends.compiler import GPUTarget
+path, warps = sys.argv[1], int(sys.argv[2])
+t = time.time()
+k = triton.compile(path, target=GPUTarget("cuda", 90, 32), options=dict(num_warps=warps, num_stages=1))
+res = {"triton_s": round(time.time() - t, 2)}
+ptx = k.asm["ptx"]
+res.update(ptx_lines=ptx.count("\n"), ld_global=ptx.count("ld.global"), fma=ptx.count("fma.rn"))
+bindir = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin")
+ptxas = next((os.path.join(bindir, b) for b in ("ptxas-blackwell", "ptxas") if os.path.exists(os.path.join(bindir, b))), None)
+if ptxas:
+    open(path + ".ptx", "w").write(ptx)
+    t = time.time()
+    r = subprocess.run([ptxas, "-v", "--gpu-name", "sm_90a", path + ".ptx", "-o", path + ".cubin"],
+                       capture_output=True, text=True)
+    res["ptxas_s"] = round(time.time() - t, 2)
+    for key, pat in (("registers", r"Used (\d+) registers"), ("spill_stores_B", r"(\d+) bytes spill stores"),
+                     ("spill_loads_B", r"(\d+) bytes spill loads"), ("stack_B", r"(\d+) bytes stack frame")):
+        m = re.search(pat, r.stderr)
+        res[key] = int(m.group(1)) if m else None
+    if r.returncode:
+        res["ptxas_error"] = r.stderr.strip().splitlines()[-1:]
+print("RESULT " + json.dumps(res))
+"""
+
+
+def _last_error(stderr):
+    """The exception line of a child's traceback (not jax's note about filtered frames)."""
+    lines = [ln.strip() for ln in stderr.strip().splitlines() if ln.strip()]
+    errs = [ln for ln in lines if re.match(r"^[\w.]*(Error|Exception)\b", ln)]
+    return (errs or lines or ["no output"])[-1][:300]
+
+
+def _bad(msg):
+    print(f"triton_offline: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+def _lanes_settings(g):
+    from mjx_loco.qp import QPSettings
+    return QPSettings.warm(50, loop="lanes", triangular="lanes", lane_groups=g)
+
+
+def _fused_settings():
+    """The loop kernel as control.tsid.controller_qp_settings runs it on a GPU (2 warps, paired
+    matvec; built here without importing mujoco, so that the device check needs jax only)."""
+    from mjx_loco.qp import QPSettings
+    return QPSettings.warm(50, loop="pallas", pallas_warps=2, matvec="symmetric")
+
+
+def _chain_call(N, interpret=False):
+    """A straight chain of N row loads, t = 0.5 t + x[k] (one QP per thread, as the lanes kernels
+    load): the smallest kernel whose Triton compile shows the Coalesce pass's growth."""
+    import jax
+    import jax.numpy as jnp
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    def kernel(x_ref, o_ref):
+        t = x_ref[0, :]
+        for k in range(1, N):
+            t = t * 0.5 + x_ref[k, :]
+        o_ref[0, :] = t
+
+    def call(x):
+        kw = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=1, num_stages=1)}
+        return pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((1, x.shape[1]), jnp.float32),
+                              grid=(x.shape[1] // 32,), in_specs=[pl.BlockSpec((N, 32), lambda i: (0, i))],
+                              out_specs=pl.BlockSpec((1, 32), lambda i: (0, i)), interpret=interpret, **kw)(x)
+    return call
+
+
+def _specs(kernels, n, m, groups, interpret=False, B=256, loads=()):
+    """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
+    `module names`: the Triton modules its lowering makes, in order."""
+    from mjx_loco.qp import fused, lanes
+
+    vec_n, vec_m = (B, n), (B, m)
+    w = lanes.LANES // 32
+    out = {}
+    if "lanes" in kernels:
+        for g in groups:
+            st = _lanes_settings(g)
+            fn = lambda *a, st=st, g=g: lanes.factor_and_loop(*a, st, 1e6, interpret=interpret, groups=g)  # noqa: E731
+            out[f"lanes_g{g}"] = (fn, [(B, n, n), (B, m, n), vec_m, vec_n, vec_n, vec_m, vec_m, vec_m, vec_m], w,
+                                  ("lanes_factor", f"lanes_loop_g{g}"))
+    if "lanes_chol" in kernels:
+        out["lanes_chol"] = (lambda K: lanes.chol_inv(K, interpret=interpret), [(B, n, n)], w, ("lanes_chol",))
+    if "fused_loop" in kernels:
+        st = _fused_settings()
+        fn = lambda S, Bt, L, q, b, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
+            S, Bt, L, q, b, z, y, rv, lo, hi, sig[:, 0], st, interpret=interpret)
+        out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
+                                  (B, 1)], st.pallas_warps, ("fused_loop",))
+    if "chain" in kernels:
+        for N in loads:
+            out[f"chain_{N}"] = (_chain_call(N, interpret), [(N, B)], 1, (f"chain_{N}",))
+    return out
+
+
+def _lower(specs):
+    """{module name: (module text, num_warps)}, lowered for CUDA on this host (no GPU needed)."""
+    import jax
+    import jax.numpy as jnp
+    from jax._src.pallas.triton import lowering as tl
+
+    mods = []
+    orig = tl.lower_jaxpr_to_triton_module
+
+    def capture(*a, **k):
+        res = orig(*a, **k)
+        mods.append(str(res.module))
+        return res
+
+    tl.lower_jaxpr_to_triton_module = capture
+    out = {}
+    try:
+        for fn, shapes, warps, names in specs.values():
+            del mods[:]
+            args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+            jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
+            for name, text in zip(names, mods):
+                out.setdefault(name, (text, warps))
+    finally:
+        tl.lower_jaxpr_to_triton_module = orig
+    return out
+
+
+def _first_call_one(spec_args):
+    """--first-call's child: jax's own compile of one kernel choice on this host's GPU."""
+    import jax
+    import jax.numpy as jnp
+    name, n, m, g = spec_args[0], int(spec_args[1]), int(spec_args[2]), int(spec_args[3])
+    kernel = name.split("_g")[0] if name.startswith("lanes_g") else name.split("_")[0] if name.startswith("chain_") \
+        else name
+    loads = (int(name.split("_")[1]),) if kernel == "chain" else ()
+    fn, shapes, _, _ = _specs([kernel], n, m, [g], B=16384, loads=loads)[name]
+    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+    t = time.time()
+    lowered = jax.jit(fn).lower(*args)
+    t_lower = time.time() - t
+    lowered.compile()
+    print("RESULT " + json.dumps({"lower_s": round(t_lower, 2), "compile_s": round(time.time() - t - t_lower, 2),
+                                  "device": str(jax.devices()[0].device_kind), "jax": jax.__version__}))
+
+
+def _first_call(specs, n, m, timeout):
+    """Each kernel choice compiled by jax on this host's GPU, in a child process with a limit."""
+    rows = {}
+    for name in specs:
+        g = name[len("lanes_g"):] if name.startswith("lanes_g") else "1"
+        t = time.time()
+        try:
+            r = subprocess.run([sys.executable, __file__, "--_first-call-one", name, str(n), str(m), g],
+                               capture_output=True, text=True, timeout=timeout)
+            found = [line for line in r.stdout.splitlines() if line.startswith("RESULT ")]
+            row = json.loads(found[-1][7:]) if found else \
+                {"error": _last_error(r.stderr)}
+        except subprocess.TimeoutExpired:
+            row = {"error": f"jax's compile did not finish in {timeout} s"}
+        row["wall_s"] = round(time.time() - t, 1)
+        rows[name] = row
+        print(f"{name}: {json.dumps(row)}", flush=True)
+    return rows
+
+
+def _offline(specs, out, timeout, triton_python):
+    t = time.time()
+    mods = _lower(specs)
+    print(f"lowered {len(mods)} module(s) in {time.time() - t:.1f} s", flush=True)
+    rows = {}
+    for name, (text, warps) in mods.items():
+        path = out / f"{name}.ttir"
+        path.write_text(text)
+        row = {"mlir_lines": text.count("\n"), "scf_for": text.count("scf.for"), "num_warps": warps}
+        t = time.time()
+        try:
+            r = subprocess.run([triton_python, "-c", _COMPILE, str(path), str(warps)], capture_output=True,
+                               text=True, timeout=timeout)
+            found = [line for line in r.stdout.splitlines() if line.startswith("RESULT ")]
+            if found:
+                row.update(json.loads(found[-1][7:]))
+            else:
+                row["error"] = _last_error(r.stderr)
+            # MLIR_ENABLE_TIMING prints the pass table on stderr: keep the slowest pass
+            passes = re.findall(r"^\s+([0-9.]+) \(\s*[0-9.]+%\)\s+(\w+)\s*$", r.stderr, re.M)
+            if passes:
+                s, p = max(((float(s), p) for s, p in passes if p not in ("Total", "Rest")), default=(0.0, ""))
+                row["slowest_pass"], row["slowest_pass_s"] = p, round(s, 2)
+        except subprocess.TimeoutExpired:
+            row["error"] = f"Triton compile did not finish in {timeout} s"
+        row["wall_s"] = round(time.time() - t, 1)
+        rows[name] = row
+        print(f"{name}: {json.dumps(row)}", flush=True)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--kernels", default="lanes,fused_loop", help=f"comma-separated, of {', '.join(KERNELS)}")
+    ap.add_argument("--n", type=int, default=38, help="QP variables (the controller's closed chain: 38)")
+    ap.add_argument("--m", type=int, default=42, help="QP rows (the controller's closed chain: 42)")
+    ap.add_argument("--groups", default="1,4", help="lane groups per program for the lanes loop kernel")
+    ap.add_argument("--loads", default="100,200,400", help="row loads of each `chain` kernel")
+    ap.add_argument("--timeout", type=int, default=600, help="seconds per kernel's Triton compile")
+    ap.add_argument("--triton-python", default=sys.executable, help="a Python that can import triton")
+    ap.add_argument("--first-call", action="store_true",
+                    help="on a GPU host: time jax's own compile of each kernel instead (no pip triton)")
+    ap.add_argument("--out", default="runs/triton_offline", help="directory for the modules and the JSON")
+    a = ap.parse_args(argv)
+    kernels = [k for k in a.kernels.split(",") if k]
+    for k in kernels:
+        if k not in KERNELS:
+            _bad(f"--kernels has '{k}'; allowed: {', '.join(KERNELS)}")
+    try:
+        groups = [int(g) for g in a.groups.split(",") if g]
+    except ValueError:
+        _bad(f"--groups={a.groups!r}; must be comma-separated ints >= 1")
+    if not groups or min(groups) < 1:
+        _bad(f"--groups={a.groups!r}; must be comma-separated ints >= 1")
+    try:
+        loads = [int(k) for k in a.loads.split(",") if k]
+    except ValueError:
+        _bad(f"--loads={a.loads!r}; must be comma-separated ints >= 2")
+    if "chain" in kernels and (not loads or min(loads) < 2):
+        _bad(f"--loads={a.loads!r}; must be comma-separated ints >= 2")
+    if a.n < 1 or a.m < 1:
+        _bad(f"--n {a.n} --m {a.m}; both must be >= 1")
+    if a.timeout < 1:
+        _bad(f"--timeout {a.timeout}; must be >= 1")
+    out = pathlib.Path(a.out)
+    specs = _specs(kernels, a.n, a.m, groups, loads=loads)
+    if a.first_call:
+        rows = _first_call(specs, a.n, a.m, a.timeout)
+        res = {"mode": "first-call (jax's compile on this host's GPU, 16384 QPs)"}
+    else:
+        r = subprocess.run([a.triton_python, "-c", "import triton; print(triton.__version__)"], capture_output=True,
+                           text=True)
+        if r.returncode:
+            _bad(f"--triton-python {a.triton_python} cannot import triton; `pip install triton` into it")
+        out.mkdir(parents=True, exist_ok=True)
+        rows = _offline(specs, out, a.timeout, a.triton_python)
+        res = {"mode": "offline (pip triton, no GPU)", "triton": r.stdout.strip(), "target": "cuda sm_90 (ptxas sm_90a)"}
+    res.update(n=a.n, m=a.m, date=time.strftime("%Y-%m-%d"), host_cpus=os.cpu_count(), rows=rows)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "triton_offline.json").write_text(json.dumps(res, indent=1))
+    print(f"wrote {out / 'triton_offline.json'}")
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["--_first-call-one"]:
+        sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+        _first_call_one(sys.argv[2:])
+    else:
+        main()
