@@ -34,20 +34,10 @@ factor+iterations solve (`controller_setting_*_one_kernel_wK`, `..._factor_kerne
 those rows were removed with the kernels in session 14 (results kept in BENCHMARKS.md, "The
 factor kernel and the one-kernel solve, timed", and docs/bench/h100-s13/; code at commit cf4c826).
 
-Session 15 adds L⁻¹ from K with one QP per GPU thread (qp/lanes.py, QPSettings.triangular="lanes"):
-`lanes_chol_inv_wK` (K QPs per program), `lanes_chol_inv_and_LinvAt_from_K` (against the alt_chol
-row) and the controller's setting with it (`controller_setting_*_loop_pallas_lanes_sym_w2`); and the
-iterations with one QP per thread (`admm_loop_*_lanes_wK`, lanes.loop_call) and the controller's
-setting with both (`controller_setting_*_loop_lanes_lanes`).
-
-Session 16 adds the whole factor in one lanes kernel (L⁻¹, L⁻¹Aᵀ, S and b; qp/lanes.py
-_factor_t) on operands already in lane layout (`lanes_factor_kernel_lane_layout`) and with the
-moves from K and A (`lanes_factor_from_K_with_layout_moves`), against alt_chol + form_S; and the
-factor forming K itself from P, A and ρ (`lanes_factor_forming_K_from_P_A`, against form_K +
-alt_chol + form_S); the factor with the iterations, the layout kept between them
-(`lanes_factor_and_loop_*[_g4]`, lanes.factor_and_loop, K formed in the kernel), against those +
-admm_loop_*_kernel_sym_w2; and the loop with g lane groups per program (`admm_loop_*_lanes_w32_gG`). Since then
-`controller_setting_*_loop_lanes_lanes` runs factor_and_loop (admm.solve picks it for that pair).
+Sessions 15-20 added rows for one QP per GPU thread (qp/lanes.py: `lanes_*`,
+`admm_loop_*_lanes_*`, `controller_setting_*_loop_lanes_*`); they were removed with the kernels
+in session 21, never timed: Triton cannot compile those kernels in practical time (BENCHMARKS.md,
+"The lanes kernels do not compile"; code at commit 31ea918).
 """
 from __future__ import annotations
 
@@ -169,48 +159,6 @@ def main(argv=None):
     ctrl_fns["loop_pallas_blocked_chol_sym_w2"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, loop="pallas", triangular="blocked_chol", matvec="symmetric",
                                            pallas_warps=2), warm=w).x)
-    # session 15: L⁻¹ from K with one QP per GPU thread (qp/lanes.py, QPSettings.triangular="lanes"),
-    # alone at 32 / 64 / 128 QPs per program, with L⁻¹Aᵀ (as the alt_chol row), and in the
-    # controller's setting (otherwise the row above)
-    from mjx_loco.qp import lanes
-    lanes_fns = {w: jax.jit(lambda K, w=w: lanes.chol_inv(K, lanes=w)) for w in (32, 64, 128)}
-    lanes_at = jax.jit(lambda K, A: (lambda X: (jnp.einsum("bij,bkj->bik", X, A, precision=HIGHEST), X))(
-        lanes.chol_inv(K)))
-    # session 16: g lane groups per program, one after the other (fewer groups resident per SM,
-    # so that S may stay in the L1 across the iterations)
-    lanes_loop = {(w, g): jax.jit(lambda F, z, y, w=w, g=g: lanes.loop_call(
-        F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y, rho_vec, lo, hi, F.sig, st, lanes=w, groups=g)[:2])
-        for w, g in ((32, 1), (32, 2), (32, 4), (32, 8))}
-    # session 16: the whole factor (L⁻¹, L⁻¹Aᵀ, S, b) in one lanes kernel, on operands already in
-    # lane layout and with the layout moves from K and A; then factor and iterations together
-    # (lanes.factor_and_loop, the layout kept between the two kernels), against alt_chol + form_S
-    # + admm_loop_50_kernel_sym_w2
-    Bp = -(-B // 32) * 32
-    dK = jnp.sqrt(jnp.diagonal(K, axis1=1, axis2=2))
-    lane_ops = (lanes._T(lanes._packed(K), Bp), lanes._T(As, Bp), lanes._T(dK, Bp), lanes._T(qs, Bp))
-    from mjx_loco._compat import on_gpu
-    interp = not on_gpu()
-    lanes_fac_t = jax.jit(lambda *o: lanes._factor_t(*o, n=n, m=m, lanes=32, interpret=interp))
-    lanes_fac = jax.jit(lambda K, A, dK, r: lanes._factor_t(
-        lanes._T(lanes._packed(K), Bp), lanes._T(A, Bp), lanes._T(dK, Bp), lanes._T(r, Bp), n=n, m=m, lanes=32,
-        interpret=interp))
-    # with K formed in the kernel too (form_k: P, A, ρ in; the layout moves of P and A outside),
-    # against form_K + alt_chol + form_S
-    lanes_fack = jax.jit(lambda P, A, q: lanes._factor_t(
-        lanes._T(lanes._packed(P), Bp), lanes._T(A, Bp), lanes._T(rho_vec, Bp), lanes._T(q, Bp),
-        lanes._T(jnp.zeros_like(q), Bp), n=n, m=m, lanes=32, interpret=interp, form_k=True, sigma=1e-6,
-        max_cond=1e6))
-    st_l = dataclasses.replace(st, loop="lanes", triangular="lanes")
-    lanes_fl = {g: jax.jit(lambda P, A, q, z, y, g=g: lanes.factor_and_loop(
-        P, A, rho_vec, q, jnp.zeros_like(q), z, y, lo, hi, st_l, 1e6, groups=g)[:2]) for g in (1, 4)}
-    # "loop_lanes_lanes": admm.solve runs lanes.factor_and_loop for this pair
-    ctrl_fns["loop_lanes_lanes"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
-        P, q, A, l, u, dataclasses.replace(ctrl, loop="lanes", triangular="lanes"), warm=w).x)
-    ctrl_fns["loop_lanes_lanes_g4"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
-        P, q, A, l, u, dataclasses.replace(ctrl, loop="lanes", triangular="lanes", lane_groups=4), warm=w).x)
-    ctrl_fns["loop_pallas_lanes_sym_w2"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
-        P, q, A, l, u, dataclasses.replace(ctrl, loop="pallas", triangular="lanes", matvec="symmetric",
-                                           pallas_warps=2), warm=w).x)
     ctrl_1 = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, iters=1, triangular="blocked_chol"), warm=w).x)
 
@@ -224,15 +172,6 @@ def main(argv=None):
              (f"admm_loop_{a.iters}_kernel_sym_w2", loopk_s10, (F, z0, y0)),
              ("alt_blocked_Linv_and_LinvAt", blocked, (L, As)),
              ("alt_chol_inv_blocked_and_LinvAt_from_K", chol_blocked, (K, As)),
-             *((f"lanes_chol_inv_w{w}", fn, (K,)) for w, fn in lanes_fns.items()),
-             *((f"admm_loop_{a.iters}_lanes_w{w}" + (f"_g{g}" if g > 1 else ""), fn, (F, z0, y0))
-               for (w, g), fn in lanes_loop.items()),
-             ("lanes_chol_inv_and_LinvAt_from_K", lanes_at, (K, As)),
-             ("lanes_factor_kernel_lane_layout", lanes_fac_t, lane_ops),
-             ("lanes_factor_from_K_with_layout_moves", lanes_fac, (K, As, dK, qs)),
-             ("lanes_factor_forming_K_from_P_A", lanes_fack, (Ps, As, qs)),
-             *((f"lanes_factor_and_loop_{a.iters}" + (f"_g{g}" if g > 1 else ""), fn,
-                (Ps, As, qs, z0, y0)) for g, fn in lanes_fl.items()),
              *((f"whole_warm_{k}_{t}", whole[k, t], (P, q, A, lo, hi))
                for (k, t) in whole),
              *((f"controller_setting_{a.iters}_{lp}", fn, (P, q, A, lo, hi, prev))
@@ -280,15 +219,6 @@ def main(argv=None):
            "max_abs_diff_LinvAt": float(jnp.max(jnp.abs(Bt_b - W[..., :m]))),
            "max_abs_LinvAt": float(jnp.max(jnp.abs(W[..., :m])))}
     acc["max_abs_S"] = float(jnp.max(jnp.abs(S)))
-    if "ms" in rows.get("lanes_chol_inv_w32", {}):
-        Linv_l = lanes_fns[32](K)
-        acc["lanes_LinvKLinvT_minus_I"] = float(jnp.max(jnp.abs(
-            jnp.einsum("bij,bjk,blk->bil", Linv_l, K, Linv_l, precision=HIGHEST) - eye)))
-    if "lanes_factor_kernel_lane_layout" in rows and "failed" not in rows["lanes_factor_kernel_lane_layout"]:
-        _, Btt, St, _, badt = lanes_fac_t(*lane_ops)     # against trsm's L⁻¹Aᵀ and S (float32)
-        acc["lanes_factor_max_abs_diff_LinvAt"] = float(jnp.max(jnp.abs(Btt.T[:B].reshape(B, n, m) - W[..., :m])))
-        acc["lanes_factor_max_abs_diff_S"] = float(jnp.max(jnp.abs(St.T[:B] - lanes._packed(S))))
-        acc["lanes_factor_failed_QPs"] = int(jnp.sum(badt[0, :B] > 0.5))
     print(json.dumps(acc))
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": B, "n": n, "m": m,
            "iters": a.iters, "reps": a.reps, "rows": rows, "accuracy": acc,

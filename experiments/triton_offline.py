@@ -2,17 +2,21 @@
 time (and its slowest pass), then ptxas's registers and spills. A CPU check to run before
 spending device time on a kernel.
 
-    pip install triton                     # any env: Triton's wheel bundles LLVM and ptxas
-    python experiments/triton_offline.py [--kernels lanes,fused_loop] [--n 38] [--m 42]
-        [--groups 1,4] [--timeout 600] [--triton-python PATH] [--out DIR]
+    pip install -e .[kernel-check]         # or `pip install triton` into any env: the wheel
+                                           # bundles LLVM and ptxas
+    python experiments/triton_offline.py [--kernels fused_loop,chain] [--n 38] [--m 42]
+        [--loads 100,200,400] [--timeout 600] [--triton-python PATH] [--out DIR]
+    python experiments/triton_offline.py --first-call ...    # on a GPU host: jax's own compile
 
-Why (session 21): the lanes kernels (qp/lanes.py) had never run on a GPU, and their Triton
-modules only passed MLIR's verifier on the CPU. Compiled here with Triton 3.9, a straight chain
-of 100 row loads took 2.2 s in Triton's Coalesce pass and 400 loads 157 s (BENCHMARKS.md): that
-pass computes, for every load and store, the whole slice of operations connected to it
-(mlir::getSlice, each member's forward and backward slices), so its cost grows as (memory ops) ×
-(connected ops)², about the cube of a straight-line kernel's size. Kernels with thousands of
-unrolled loads then take hours to compile, on the device as here. This tool times it first.
+Why (session 21): the lanes kernels (qp/lanes.py, sessions 15-20: one QP per GPU thread in
+unrolled scalar code) had never run on a GPU; their Triton modules only passed MLIR's verifier
+on the CPU. Compiled here, they did not finish in practical time at the controller's size, and
+they were removed (BENCHMARKS.md, "The lanes kernels do not compile"; this tool's `lanes` kernels
+are at commit 31ea918). The cause is Triton's Coalesce pass: for every load and store it builds
+the whole slice of operations connected to it (mlir::getSlice, every member's forward and
+backward slices), so its cost grows as (memory ops) × (connected ops)², about the cube of a
+straight-line kernel's size (the `chain` kernels show it). XLA's Triton pipeline runs the same
+pass. This tool times a kernel's compile before a device call does.
 
 Steps: the kernels are lowered for CUDA in this process (jax's Pallas lowering, as the test
 `lower_triton` fixture does); each Triton module is written to DIR/<name>.ttir and compiled by
@@ -21,10 +25,11 @@ the kernel's warps; ptxas -v (Triton's bundled one, sm_90a) then reports registe
 The jax on the device bundles its own Triton build, so its times can differ; the growth is the
 pass's algorithm, not this build's. Results: DIR/triton_offline.json.
 
-Kernels (`--kernels`): `lanes` (lanes.factor_and_loop: the factor kernel and the loop kernel, at
-each of `--groups`), `lanes_chol` (lanes.chol_inv), `fused_loop` (qp/fused.py's loop kernel at
-the controller's setting: it compiles on the GPU in seconds, so it calibrates this host's times),
-`chain` (a straight chain of `--loads` row loads: the growth alone).
+Kernels (`--kernels`): `fused_loop` (qp/fused.py's loop kernel at the controller's setting,
+n × m from --n, --m: it compiles on the GPU in seconds, so it calibrates this host's times) and
+`chain` (a straight chain of `--loads` row loads, one QP per thread: the growth alone), and
+`matvec` / `rowloop` (a k × k matvec, k² = `--loads`, with the vector in registers: unrolled, or
+with the row index dynamic in a loop, so that one row's k loads are emitted once).
 """
 from __future__ import annotations
 
@@ -37,7 +42,7 @@ import subprocess
 import sys
 import time
 
-KERNELS = ("lanes", "lanes_chol", "fused_loop", "chain")
+KERNELS = ("fused_loop", "chain", "matvec", "rowloop")
 
 # runs under --triton-python: compile one .ttir and report
 _COMPILE = r"""
@@ -83,11 +88,6 @@ def _bad(msg):
     sys.exit(2)
 
 
-def _lanes_settings(g):
-    from mjx_loco.qp import QPSettings
-    return QPSettings.warm(50, loop="lanes", triangular="lanes", lane_groups=g)
-
-
 def _fused_settings():
     """The loop kernel as control.tsid.controller_qp_settings runs it on a GPU (2 warps, paired
     matvec; built here without importing mujoco, so that the device check needs jax only)."""
@@ -117,22 +117,48 @@ def _chain_call(N, interpret=False):
     return call
 
 
-def _specs(kernels, n, m, groups, interpret=False, B=256, loads=()):
+def _matvec_call(N, rolled, interpret=False):
+    """t = S w for a k × k S (k = √N), one QP per thread, w loaded once into registers: every row
+    unrolled (`rolled` False), or a fori_loop over the rows with a dynamic row index."""
+    import jax
+    import jax.numpy as jnp
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    k = int(round(N ** 0.5))
+
+    def row(x_ref, w, i):
+        t = w[0] * x_ref[pl.ds(k + i * k, 1), :][0]
+        for j in range(1, k):
+            t = t + x_ref[pl.ds(k + i * k + j, 1), :][0] * w[j]
+        return t
+
+    def kernel(x_ref, o_ref):
+        w = [x_ref[j, :] for j in range(k)]
+        if rolled:
+            def body(i, c):
+                o_ref[pl.ds(i, 1), :] = row(x_ref, w, i)[None]
+                return c
+            jax.lax.fori_loop(0, k, body, 0)
+        else:
+            for i in range(k):
+                o_ref[i, :] = row(x_ref, w, i)
+
+    def call(x):
+        kw = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=1, num_stages=1)}
+        return pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((k, x.shape[1]), jnp.float32),
+                              grid=(x.shape[1] // 32,), in_specs=[pl.BlockSpec((k + k * k, 32), lambda i: (0, i))],
+                              out_specs=pl.BlockSpec((k, 32), lambda i: (0, i)), interpret=interpret, **kw)(x)
+    return call, k + k * k
+
+
+def _specs(kernels, n, m, interpret=False, B=256, loads=()):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    from mjx_loco.qp import fused, lanes
+    from mjx_loco.qp import fused
 
     vec_n, vec_m = (B, n), (B, m)
-    w = lanes.LANES // 32
     out = {}
-    if "lanes" in kernels:
-        for g in groups:
-            st = _lanes_settings(g)
-            fn = lambda *a, st=st, g=g: lanes.factor_and_loop(*a, st, 1e6, interpret=interpret, groups=g)  # noqa: E731
-            out[f"lanes_g{g}"] = (fn, [(B, n, n), (B, m, n), vec_m, vec_n, vec_n, vec_m, vec_m, vec_m, vec_m], w,
-                                  ("lanes_factor", f"lanes_loop_g{g}"))
-    if "lanes_chol" in kernels:
-        out["lanes_chol"] = (lambda K: lanes.chol_inv(K, interpret=interpret), [(B, n, n)], w, ("lanes_chol",))
     if "fused_loop" in kernels:
         st = _fused_settings()
         fn = lambda S, Bt, L, q, b, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
@@ -142,6 +168,11 @@ def _specs(kernels, n, m, groups, interpret=False, B=256, loads=()):
     if "chain" in kernels:
         for N in loads:
             out[f"chain_{N}"] = (_chain_call(N, interpret), [(N, B)], 1, (f"chain_{N}",))
+    for name in ("matvec", "rowloop"):
+        if name in kernels:
+            for N in loads:
+                fn, rows = _matvec_call(N, name == "rowloop", interpret)
+                out[f"{name}_{N}"] = (fn, [(rows, B)], 1, (f"{name}_{N}",))
     return out
 
 
@@ -177,11 +208,10 @@ def _first_call_one(spec_args):
     """--first-call's child: jax's own compile of one kernel choice on this host's GPU."""
     import jax
     import jax.numpy as jnp
-    name, n, m, g = spec_args[0], int(spec_args[1]), int(spec_args[2]), int(spec_args[3])
-    kernel = name.split("_g")[0] if name.startswith("lanes_g") else name.split("_")[0] if name.startswith("chain_") \
-        else name
-    loads = (int(name.split("_")[1]),) if kernel == "chain" else ()
-    fn, shapes, _, _ = _specs([kernel], n, m, [g], B=16384, loads=loads)[name]
+    name, n, m = spec_args[0], int(spec_args[1]), int(spec_args[2])
+    kernel = name.split("_")[0] if name.startswith(("chain_", "matvec_", "rowloop_")) else name
+    loads = (int(name.split("_")[1]),) if kernel in ("chain", "matvec", "rowloop") else ()
+    fn, shapes, _, _ = _specs([kernel], n, m, B=16384, loads=loads)[name]
     args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
     t = time.time()
     lowered = jax.jit(fn).lower(*args)
@@ -195,10 +225,9 @@ def _first_call(specs, n, m, timeout):
     """Each kernel choice compiled by jax on this host's GPU, in a child process with a limit."""
     rows = {}
     for name in specs:
-        g = name[len("lanes_g"):] if name.startswith("lanes_g") else "1"
         t = time.time()
         try:
-            r = subprocess.run([sys.executable, __file__, "--_first-call-one", name, str(n), str(m), g],
+            r = subprocess.run([sys.executable, __file__, "--_first-call-one", name, str(n), str(m)],
                                capture_output=True, text=True, timeout=timeout)
             found = [line for line in r.stdout.splitlines() if line.startswith("RESULT ")]
             row = json.loads(found[-1][7:]) if found else \
@@ -244,11 +273,11 @@ def _offline(specs, out, timeout, triton_python):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--kernels", default="lanes,fused_loop", help=f"comma-separated, of {', '.join(KERNELS)}")
+    ap.add_argument("--kernels", default="fused_loop,chain", help=f"comma-separated, of {', '.join(KERNELS)}")
     ap.add_argument("--n", type=int, default=38, help="QP variables (the controller's closed chain: 38)")
     ap.add_argument("--m", type=int, default=42, help="QP rows (the controller's closed chain: 42)")
-    ap.add_argument("--groups", default="1,4", help="lane groups per program for the lanes loop kernel")
-    ap.add_argument("--loads", default="100,200,400", help="row loads of each `chain` kernel")
+    ap.add_argument("--loads", default="100,200,400",
+                    help="row loads of each chain kernel (matvec, rowloop: k² of a k × k matvec)")
     ap.add_argument("--timeout", type=int, default=600, help="seconds per kernel's Triton compile")
     ap.add_argument("--triton-python", default=sys.executable, help="a Python that can import triton")
     ap.add_argument("--first-call", action="store_true",
@@ -260,23 +289,17 @@ def main(argv=None):
         if k not in KERNELS:
             _bad(f"--kernels has '{k}'; allowed: {', '.join(KERNELS)}")
     try:
-        groups = [int(g) for g in a.groups.split(",") if g]
-    except ValueError:
-        _bad(f"--groups={a.groups!r}; must be comma-separated ints >= 1")
-    if not groups or min(groups) < 1:
-        _bad(f"--groups={a.groups!r}; must be comma-separated ints >= 1")
-    try:
         loads = [int(k) for k in a.loads.split(",") if k]
     except ValueError:
         _bad(f"--loads={a.loads!r}; must be comma-separated ints >= 2")
-    if "chain" in kernels and (not loads or min(loads) < 2):
+    if {"chain", "matvec", "rowloop"} & set(kernels) and (not loads or min(loads) < 2):
         _bad(f"--loads={a.loads!r}; must be comma-separated ints >= 2")
     if a.n < 1 or a.m < 1:
         _bad(f"--n {a.n} --m {a.m}; both must be >= 1")
     if a.timeout < 1:
         _bad(f"--timeout {a.timeout}; must be >= 1")
     out = pathlib.Path(a.out)
-    specs = _specs(kernels, a.n, a.m, groups, loads=loads)
+    specs = _specs(kernels, a.n, a.m, loads=loads)
     if a.first_call:
         rows = _first_call(specs, a.n, a.m, a.timeout)
         res = {"mode": "first-call (jax's compile on this host's GPU, 16384 QPs)"}

@@ -281,11 +281,11 @@ def test_with_qp_keeps_the_tick_solve_in_step():
     assert e.qp_tick == dataclasses.replace(e.qp, iters=c.qp_tick.iters) and e.qp_tick.scaling == 3
     assert c.with_qp(tick_iters=0).qp_tick is None
     assert c.with_qp(tick_iters=0).with_qp(tick_iters=120).qp_tick.iters == 120
-    g = c.with_qp(loop="lanes", triangular="lanes", lane_groups=4)   # --qp-lane-groups: both solves
-    assert (g.qp.lane_groups, g.qp_tick.lane_groups, g.qp_tick.loop) == (4, 4, "lanes")
+    g = c.with_qp(warps=4, matvec="einsum")       # --qp-warps / --qp-matvec: both solves
+    assert (g.qp.pallas_warps, g.qp_tick.pallas_warps, g.qp_tick.matvec) == (4, 4, "einsum")
     for kw, msg in (({"iters": -1}, "qp iters -1 must be"), ({"tick_iters": -2}, "qp tick iters -2 must be"),
                     ({"backend": "cuda"}, "qp backend 'cuda'; allowed"),
-                    ({"lane_groups": 0}, "lane_groups=0; must be an int >= 1")):
+                    ({"loop": "lanes"}, "QPSettings.loop='lanes'; allowed: xla, pallas, auto$")):
         with pytest.raises(UsageError, match=msg):
             c.with_qp(**kw)
 

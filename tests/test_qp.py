@@ -415,7 +415,7 @@ def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default, triangular
     assert np.median(e_blk) <= 1e-3 and np.percentile(e_blk, 99) <= 1e-2
     assert np.median(e_blk) <= 2 * np.median(e_trsm) + 1e-6
     assert (np.asarray(blk.flags) & FLAGS_FAILED == 0).all()
-    with pytest.raises(UsageError, match="QPSettings.triangular='lu'; allowed: trsm, blocked, blocked_chol, lanes, auto"):
+    with pytest.raises(UsageError, match="QPSettings.triangular='lu'; allowed: trsm, blocked, blocked_chol, auto"):
         QPSettings(triangular="lu").validate()
 
 

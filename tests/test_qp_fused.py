@@ -229,7 +229,7 @@ def test_loop_kernel_with_the_controllers_settings():
 def test_loop_kernel_selection_and_errors():
     with pytest.raises(UsageError, match="loop='pallas' runs no ρ update"):
         QPSettings(loop="pallas").validate()            # the cold default re-estimates ρ
-    with pytest.raises(UsageError, match="QPSettings.loop='gpu'; allowed: xla, pallas, lanes, auto"):
+    with pytest.raises(UsageError, match="QPSettings.loop='gpu'; allowed: xla, pallas, auto"):
         QPSettings.warm(loop="gpu").validate()
     arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
     if jax.default_backend() != "gpu":                  # 'auto' off the GPU is XLA's loop, bit for bit

@@ -33,10 +33,7 @@ kernel per QP (mjx_loco.qp.fused, K Triton warps per program, --pallas-warps), a
 the warm settings with only the ADMM iterations as one Pallas kernel per QP (QPSettings.loop=
 "pallas"). The controller runs XLA's setup with the loop kernel on a GPU (its loop="auto",
 since session 9), i.e. the "loopk" row, and XLA's loop elsewhere ("warm"); EnvConfig.with_qp(
-backend=..., loop=...) changes it. With --lanes, "loopk-lchol" is the loopk row with L⁻¹ from
-qp/lanes.py (QPSettings.triangular="lanes", one QP per GPU thread) and "lanes" has the iterations
-there too (loop="lanes"; since session 16 K, the factor and the iterations in two lanes kernels,
-lanes.factor_and_loop); "lanes-g4" is that with 4 lane groups per program (QPSettings.lane_groups).
+backend=..., loop=...) changes it.
 
 The floor: one condensed ADMM iteration reads the m x m matrix S of each QP (float32) plus a
 few m-vectors and does one m x m matvec. bytes/iter/QP x iters x QPs/s, compared with the
@@ -117,9 +114,6 @@ def _parse(argv):
                    help="warm XLA rows: one Ruiz step from the previous solution's equilibration (QPSettings "
                         "scaling=1, warm_scaling=True), or with --no-warm-scaling OSQP's 10 from the identity "
                         "(default: the controller's setting, which is the former)")
-    p.add_argument("--lanes", action="store_true",
-                   help="also time the loop-kernel row with L⁻¹ from qp/lanes.py (row loopk-lchol: "
-                        "QPSettings.triangular='lanes') and with the iterations there too (row lanes: loop='lanes')")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.warm_backends is not None:
@@ -348,13 +342,6 @@ def _main(argv: Sequence[str] | None = None) -> None:
         loop_s = {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
                       base_l, matvec=mv, pallas_warps=base_l.pallas_warps if w is None else w).validate()
                   for tag, mv in forms for w in [None] + list(a.loop_warps)}
-    if a.lanes and loop_s:   # one QP per GPU thread (qp/lanes.py): the factor's L⁻¹, then the loop too
-        # (timed in this order, the likeliest winner first: each lanes row compiles its own kernels)
-        base_l = next(iter(loop_s.values()))
-        lanes_s = dataclasses.replace(base_l, triangular="lanes", loop="lanes").validate()
-        loop_s["lanes-g4"] = dataclasses.replace(lanes_s, lane_groups=4).validate()
-        loop_s["lanes"] = lanes_s
-        loop_s["loopk-lchol"] = dataclasses.replace(base_l, triangular="lanes").validate()
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),
@@ -513,7 +500,7 @@ def _table(result: dict, out: Path) -> None:
         print(f"fused kernel floor: {ff['ops'] / 1e6:.2f} M ops and {ff['bytes'] / 1e3:.1f} kB per QP "
               f"(tiles {ff['N']}x{ff['M']})")
     for r in result["results"]:
-        for key in [k for k in r if k in ("cold", "warm") or k.startswith(("fused", "loopk", "lanes"))]:
+        for key in [k for k in r if k in ("cold", "warm") or k.startswith(("fused", "loopk"))]:
             c = r[key]
             frac = "?" if c["frac_of_bandwidth"] is None else f"{100 * c['frac_of_bandwidth']:.0f}%"
             print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c['first_call_s']:.1f} | "

@@ -83,8 +83,8 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 
 # QPSettings.backend values: XLA ops, the fused Pallas kernel (qp/fused.py), or pallas on a GPU when allowed
 BACKENDS = ("xla", "pallas", "auto")
-TRIANGULAR = ("trsm", "blocked", "blocked_chol", "lanes", "auto")   # QPSettings.triangular
-LOOPS = ("xla", "pallas", "lanes", "auto")          # QPSettings.loop
+TRIANGULAR = ("trsm", "blocked", "blocked_chol", "auto")   # QPSettings.triangular
+LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
 
 @dataclasses.dataclass(frozen=True)
@@ -154,9 +154,9 @@ class QPSettings:
     # A Pallas factorisation kernel (K, L⁻¹, L⁻¹Aᵀ, S in 16×16 tiles) and a one-kernel
     # factor+iterations solve were tried and timed slower than XLA's factor on an H100
     # (BENCHMARKS.md, "The factor kernel and the one-kernel solve, timed"), so they were removed;
-    # the code is in git history at commit cf4c826. "lanes": L⁻¹ from K by one scalar Cholesky and
-    # inverse per GPU thread, the batch on the lane axis (qp/lanes.py; float32; interpreted off the
-    # GPU, slow); not yet timed on a GPU when written (session 15).
+    # the code is in git history at commit cf4c826. "lanes" (sessions 15-20: one QP per GPU thread
+    # in unrolled scalar code) was removed in session 21: Triton cannot compile it in practical time
+    # at the controller's size (BENCHMARKS.md, "The lanes kernels do not compile"; code at 31ea918).
     triangular: str = "trsm"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
@@ -176,10 +176,8 @@ class QPSettings:
     # works with warm_scaling. On an H100 (session 9, experiments/setup_breakdown.py, 16384 QPs of
     # n 50 / m 58) the 50 iterations took 174.7 ns per QP against 340 for XLA's loop; the
     # controller uses "auto" (control.tsid.controller_qp_settings). The solver's default stays
-    # "xla" (the cold default's ρ updates need it). "lanes": the same iterations with one QP per
-    # GPU thread (qp/lanes.py loop_call; float32, no ρ update; interpreted off the GPU, slow); not
-    # yet timed on a GPU when written (session 15). With triangular="lanes" too, K, the factor and
-    # the iterations run as two lanes kernels in one layout (lanes.factor_and_loop, session 16).
+    # "xla" (the cold default's ρ updates need it). (A "lanes" loop, one QP per GPU thread, was
+    # removed in session 21 with triangular="lanes": see there.)
     loop: str = "xla"
     # Triton warps per program of the fused kernels (speed only). 16: on an H100, 16384 random
     # n 42 / m 58 QPs at 50 iterations, the whole-solve kernel (backend="pallas") ran at 0.31M,
@@ -188,9 +186,6 @@ class QPSettings:
     # the controller's setting sets 2 (control.tsid.controller_qp_settings; session 10, bench.qp
     # loopk-* rows, 2.68M-3.36M QPs/s at 2 warps against 2.31M-2.57M at 16, H100).
     pallas_warps: int = 16
-    # loop="lanes" (qp/lanes.py): lane groups of 32 QPs per program, run one after the other (speed
-    # only; lanes._grouped says why). Not yet timed on a GPU when written (session 16).
-    lane_groups: int = 1
 
     @staticmethod
     def warm(iters: int = 25, **kw) -> "QPSettings":
@@ -247,11 +242,9 @@ class QPSettings:
             bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
         if self.loop not in LOOPS:
             bad(f"QPSettings.loop={self.loop!r}; allowed: {', '.join(LOOPS)}")
-        if self.loop in ("pallas", "lanes") and any(k < self.iters for k in self.rho_updates):
+        if self.loop == "pallas" and any(k < self.iters for k in self.rho_updates):
             bad(f"QPSettings.loop='{self.loop}' runs no ρ update; got rho_updates={self.rho_updates!r} within "
                 f"iters={self.iters} (use rho_updates=(), as QPSettings.warm does, or loop='auto')")
-        if not (isinstance(self.lane_groups, int) and self.lane_groups >= 1):
-            bad(f"QPSettings.lane_groups={self.lane_groups!r}; must be an int >= 1")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
         if self.backend == "pallas":
@@ -508,23 +501,16 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
         triangular = "blocked_chol" if on_gpu() else "trsm"
     # Later solves with L become matvecs with L^-1 (cheaper on the GPU than batched trsm of
     # vectors, and each trsm costs ~1 s of CPU compile time).
-    if triangular in ("blocked_chol", "lanes"):
-        # L⁻¹ straight from K: no library Cholesky, no L. "lanes": one QP per GPU thread
-        # (qp/lanes.py), "blocked_chol": XLA's blocked recursion (chol_inv_blocked)
-        if triangular == "lanes":
-            from mjx_loco.qp import lanes
-            if K.dtype != jnp.float32:
-                raise UsageError(f"QPSettings.triangular='lanes' needs float32; got {K.dtype} (use 'blocked_chol')")
-            Linv = lanes.chol_inv(K)
-        else:
-            Linv = chol_inv_blocked(K)
+    if triangular == "blocked_chol":
+        # L⁻¹ straight from K by XLA's blocked recursion (chol_inv_blocked): no library Cholesky, no L
+        Linv = chol_inv_blocked(K)
         bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
         Linv = jnp.where(bad[:, None, None], eye / dK[:, None, :], Linv)
     else:
         L = jnp.linalg.cholesky(K)
         bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
         L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
-    if triangular in ("blocked", "blocked_chol", "lanes"):
+    if triangular in ("blocked", "blocked_chol"):
         if triangular == "blocked":
             Linv = tri_inv_blocked(L)
         Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
@@ -615,10 +601,8 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
 
     rest = segs[1:]
     if segs and _use_loop_kernel(settings, dtype, bounds):
-        from mjx_loco.qp import fused, lanes
-        call = functools.partial(lanes.loop_call, groups=settings.lane_groups) if settings.loop == "lanes" \
-            else fused.loop_call
-        z, y, y_prev, b = call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
+        from mjx_loco.qp import fused
+        z, y, y_prev, b = fused.loop_call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
         F = F.replace(b=b)
         rest = []
     elif segs:
@@ -707,17 +691,8 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
             segs.append((start == 0 and bool(segs), min(seg, n_it - start)))
     y_prev = y
     rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-    if settings.loop == "lanes" and settings.triangular == "lanes" and segs \
-            and _use_loop_kernel(settings, dtype, bounds):
-        # both in lanes kernels: the factor and the iterations in one layout (qp/lanes.py)
-        from mjx_loco.qp import lanes
-        if dtype != jnp.float32:
-            raise UsageError(f"QPSettings.triangular='lanes' needs float32; got {dtype} (use 'blocked_chol')")
-        z, y, y_prev, xs, fbad = lanes.factor_and_loop(Ps, As, rho_vec, qs, xc, z, y, ls, us, settings,
-                                                       _max_cond(settings, dtype), groups=settings.lane_groups)
-    else:
-        xs, z, y, y_prev, rho, fbad = _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec,
-                                                     is_eq, is_free, segs, bounds, settings)
+    xs, z, y, y_prev, rho, fbad = _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec,
+                                                      is_eq, is_free, segs, bounds, settings)
     flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
 
     # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) ---
@@ -874,7 +849,7 @@ def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:
     if settings.loop == "xla":
         return False
     ok = not rho_bounds and jnp.dtype(dtype) == jnp.float32
-    if settings.loop in ("pallas", "lanes"):
+    if settings.loop == "pallas":
         if not ok:
             raise UsageError(f"QPSettings.loop='{settings.loop}' needs float32 and no ρ update within the iterations; "
                              f"got dtype {jnp.dtype(dtype).name}, ρ updates at {list(rho_bounds)}; use loop='auto'")

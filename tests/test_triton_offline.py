@@ -1,0 +1,33 @@
+"""experiments/triton_offline.py: what it lowers for CUDA on this host (no GPU, no pip triton)."""
+import pathlib
+import subprocess
+import sys
+
+from experiments import triton_offline
+
+
+def test_lowers_the_chain_with_one_load_per_row_and_the_loop_kernel():
+    """The `chain` kernel is N row loads in one dependency chain (the growth the tool measures);
+    `fused_loop` is qp/fused.py's loop kernel. Both lower to one Triton module each."""
+    mods = triton_offline._lower(triton_offline._specs(["chain", "fused_loop"], 5, 6, loads=(7, 12)))
+    assert sorted(mods) == ["chain_12", "chain_7", "fused_loop"]
+    # row loads: Pallas lowers the output write as a swap, a load (dead) plus the store
+    loads = {k: mods[k][0].count("tt.load") - mods[k][0].count("tt.store") for k in ("chain_7", "chain_12")}
+    assert loads == {"chain_7": 7, "chain_12": 12}
+    assert mods["chain_7"][1] == 1 and mods["fused_loop"][1] == 2   # num_warps: 1; the controller's 2
+
+
+def test_the_rolled_matvec_emits_one_row_of_loads():
+    """rowloop's k × k matvec is one row's k loads in a loop (plus w's k), matvec's every row's."""
+    mods = triton_offline._lower(triton_offline._specs(["matvec", "rowloop"], 1, 1, loads=(16,)))
+    loads = {k: v[0].count("tt.load") - v[0].count("tt.store") for k, v in mods.items()}
+    assert loads == {"matvec_16": 4 + 16, "rowloop_16": 4 + 4}
+    assert "scf.for" in mods["rowloop_16"][0] and "scf.for" not in mods["matvec_16"][0]
+
+
+def test_bad_kernel_name_is_a_one_line_error():
+    root = pathlib.Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "experiments" / "triton_offline.py"), "--kernels", "lanes"],
+                       capture_output=True, text=True, cwd=root)
+    assert r.returncode == 2
+    assert r.stderr.strip() == "triton_offline: --kernels has 'lanes'; allowed: fused_loop, chain, matvec, rowloop"
