@@ -47,11 +47,20 @@ def shared_env():
     return LocoEnv(EnvConfig(terrain_obs="map", vx_range=(SHARED_SPEED, SHARED_SPEED), vy_range=(0.0, 0.0)))
 
 
+# Most memory ops (loads and stores) a lowered Triton module may have. Why: Triton's Coalesce pass
+# costs about (memory ops) x (connected ops)^2, so straight-line kernels compile in a time that grows
+# as the cube of their size (BENCHMARKS.md, "The lanes kernels do not compile": a chain of 100 / 200
+# / 400 loads spent 3.2 / 19 / 166 s there; the removed lanes kernels had thousands and did not
+# finish in 900 s). The fused kernels have ~20 at the controller's sizes.
+TRITON_MEMORY_OPS_MAX = 100
+
+
 @pytest.fixture
 def lower_triton(monkeypatch):
     """`lower_triton(one, shapes)`: lower jax.jit(jax.vmap(one)) for CUDA on this host (no GPU
     needed) and return MLIR's verifier result for each Triton module it makes. This runs Pallas'
-    Triton lowering rules, which the interpreter used on the CPU does not."""
+    Triton lowering rules, which the interpreter used on the CPU does not. Each module must also
+    stay within TRITON_MEMORY_OPS_MAX loads and stores, so that it compiles in seconds."""
     import jax
     import jax.numpy as jnp
     from jax._src.pallas.triton import lowering as triton_lowering
@@ -62,6 +71,11 @@ def lower_triton(monkeypatch):
     def lower_and_verify(*a, **k):
         res = orig(*a, **k)
         verified.append(res.module.operation.verify())   # raises MLIRError on an invalid module
+        text = str(res.module)
+        mem = text.count("tt.load") + text.count("tt.store")
+        assert mem <= TRITON_MEMORY_OPS_MAX, (
+            f"Triton module has {mem} loads and stores (most allowed: {TRITON_MEMORY_OPS_MAX}); "
+            "its compile would take minutes to hours: roll the code into loops (BENCHMARKS.md)")
         return res
 
     monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", lower_and_verify)

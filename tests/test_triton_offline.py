@@ -31,3 +31,12 @@ def test_bad_kernel_name_is_a_one_line_error():
                        capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
     assert r.stderr.strip() == "triton_offline: --kernels has 'lanes'; allowed: fused_loop, chain, matvec, rowloop"
+
+
+def test_lower_triton_rejects_a_long_straight_chain(lower_triton):
+    """The lowering tests' guard (conftest.TRITON_MEMORY_OPS_MAX) stops a kernel like the removed
+    lanes ones: a straight chain of 150 loads (plus the output's swap load and its store)."""
+    import pytest
+
+    with pytest.raises(AssertionError, match="Triton module has 152 loads and stores"):
+        lower_triton(triton_offline._chain_call(150), [(3, 150, 64)])
