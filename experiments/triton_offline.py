@@ -5,7 +5,7 @@ spending device time on a kernel.
     pip install -e .[kernel-check]         # or `pip install triton` into any env: the wheel
                                            # bundles LLVM and ptxas
     python experiments/triton_offline.py [--kernels fused_loop,chain] [--n 38] [--m 42]
-        [--loads 100,200,400] [--timeout 600] [--triton-python PATH] [--out DIR]
+        [--loads 100,200,400] [--timeout 600] [--triton-python PATH] [--out DIR] [--force]
     python experiments/triton_offline.py --first-call ...    # on a GPU host: jax's own compile
 
 Why (session 21): the lanes kernels (qp/lanes.py, sessions 15-20: one QP per GPU thread in
@@ -26,8 +26,8 @@ The jax on the device bundles its own Triton build, so its times can differ; the
 pass's algorithm, not this build's. Results: DIR/triton_offline.json.
 
 Kernels (`--kernels`): `fused_loop` (qp/fused.py's loop kernel at the controller's setting,
-n × m from --n, --m: it compiles on the GPU in seconds, so it calibrates this host's times) and
-`chain` (a straight chain of `--loads` row loads, one QP per thread: the growth alone), and
+n × m from --n, --m: it compiles on the GPU in seconds, so it calibrates this host's times),
+`chain` (a straight chain of `--loads` row loads, one QP per thread: the growth alone) and
 `matvec` / `rowloop` (a k × k matvec, k² = `--loads`, with the vector in registers: unrolled, or
 with the row index dynamic in a loop, so that one row's k loads are emitted once).
 """
@@ -283,6 +283,7 @@ def main(argv=None):
     ap.add_argument("--first-call", action="store_true",
                     help="on a GPU host: time jax's own compile of each kernel instead (no pip triton)")
     ap.add_argument("--out", default="runs/triton_offline", help="directory for the modules and the JSON")
+    ap.add_argument("--force", action="store_true", help="overwrite the results already in --out")
     a = ap.parse_args(argv)
     kernels = [k for k in a.kernels.split(",") if k]
     for k in kernels:
@@ -299,6 +300,8 @@ def main(argv=None):
     if a.timeout < 1:
         _bad(f"--timeout {a.timeout}; must be >= 1")
     out = pathlib.Path(a.out)
+    if (out / "triton_offline.json").exists() and not a.force:
+        _bad(f"--out {out} already has triton_offline.json; pass --force to overwrite it, or another --out")
     specs = _specs(kernels, a.n, a.m, loads=loads)
     if a.first_call:
         rows = _first_call(specs, a.n, a.m, a.timeout)

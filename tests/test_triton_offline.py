@@ -25,12 +25,17 @@ def test_the_rolled_matvec_emits_one_row_of_loads():
     assert "scf.for" in mods["rowloop_16"][0] and "scf.for" not in mods["matvec_16"][0]
 
 
-def test_bad_kernel_name_is_a_one_line_error():
+def test_bad_input_is_a_one_line_error_and_overwrites_nothing(tmp_path):
     root = pathlib.Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, str(root / "experiments" / "triton_offline.py"), "--kernels", "lanes"],
-                       capture_output=True, text=True, cwd=root)
+    tool = str(root / "experiments" / "triton_offline.py")
+    r = subprocess.run([sys.executable, tool, "--kernels", "lanes"], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
     assert r.stderr.strip() == "triton_offline: --kernels has 'lanes'; allowed: fused_loop, chain, matvec, rowloop"
+    (tmp_path / "triton_offline.json").write_text("{}")
+    r = subprocess.run([sys.executable, tool, "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
+    assert r.returncode == 2 and (tmp_path / "triton_offline.json").read_text() == "{}"
+    assert r.stderr.strip() == (f"triton_offline: --out {tmp_path} already has triton_offline.json; "
+                                "pass --force to overwrite it, or another --out")
 
 
 def test_lower_triton_rejects_a_long_straight_chain(lower_triton):
