@@ -95,35 +95,38 @@ def _fused_settings():
     return QPSettings.warm(50, loop="pallas", pallas_warps=2, matvec="symmetric")
 
 
-def _chain_call(N, interpret=False):
-    """A straight chain of N row loads, t = 0.5 t + x[k] (one QP per thread, as the lanes kernels
-    load): the smallest kernel whose Triton compile shows the Coalesce pass's growth."""
+def _per_thread_call(kernel, rows_in, rows_out, interpret):
+    """x (rows_in, B) -> (rows_out, B) by `kernel`, 32 lanes (one warp, one QP per thread) per program."""
     import jax
     import jax.numpy as jnp
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
+    def call(x):
+        kw = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=1, num_stages=1)}
+        return pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((rows_out, x.shape[1]), jnp.float32),
+                              grid=(x.shape[1] // 32,), in_specs=[pl.BlockSpec((rows_in, 32), lambda i: (0, i))],
+                              out_specs=pl.BlockSpec((rows_out, 32), lambda i: (0, i)), interpret=interpret, **kw)(x)
+    return call
+
+
+def _chain_call(N, interpret=False):
+    """A straight chain of N row loads, t = 0.5 t + x[k] (one QP per thread, as the lanes kernels
+    load): the smallest kernel whose Triton compile shows the Coalesce pass's growth."""
     def kernel(x_ref, o_ref):
         t = x_ref[0, :]
         for k in range(1, N):
             t = t * 0.5 + x_ref[k, :]
         o_ref[0, :] = t
 
-    def call(x):
-        kw = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=1, num_stages=1)}
-        return pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((1, x.shape[1]), jnp.float32),
-                              grid=(x.shape[1] // 32,), in_specs=[pl.BlockSpec((N, 32), lambda i: (0, i))],
-                              out_specs=pl.BlockSpec((1, 32), lambda i: (0, i)), interpret=interpret, **kw)(x)
-    return call
+    return _per_thread_call(kernel, N, 1, interpret)
 
 
 def _matvec_call(N, rolled, interpret=False):
     """t = S w for a k × k S (k = √N), one QP per thread, w loaded once into registers: every row
     unrolled (`rolled` False), or a fori_loop over the rows with a dynamic row index."""
     import jax
-    import jax.numpy as jnp
     from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as plt
 
     k = int(round(N ** 0.5))
 
@@ -144,12 +147,7 @@ def _matvec_call(N, rolled, interpret=False):
             for i in range(k):
                 o_ref[i, :] = row(x_ref, w, i)
 
-    def call(x):
-        kw = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=1, num_stages=1)}
-        return pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((k, x.shape[1]), jnp.float32),
-                              grid=(x.shape[1] // 32,), in_specs=[pl.BlockSpec((k + k * k, 32), lambda i: (0, i))],
-                              out_specs=pl.BlockSpec((k, 32), lambda i: (0, i)), interpret=interpret, **kw)(x)
-    return call, k + k * k
+    return _per_thread_call(kernel, k + k * k, k, interpret), k + k * k
 
 
 def _specs(kernels, n, m, interpret=False, B=256, loads=()):
