@@ -95,7 +95,7 @@ def _fused_settings():
     return QPSettings.warm(50, loop="pallas", pallas_warps=2, matvec="symmetric")
 
 
-def _per_thread_call(kernel, rows_in, rows_out, interpret):
+def _per_thread_call(kernel, rows_in, rows_out):
     """x (rows_in, B) -> (rows_out, B) by `kernel`, 32 lanes (one warp, one QP per thread) per program."""
     import jax
     import jax.numpy as jnp
@@ -103,14 +103,14 @@ def _per_thread_call(kernel, rows_in, rows_out, interpret):
     from jax.experimental.pallas import triton as plt
 
     def call(x):
-        kw = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=1, num_stages=1)}
         return pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((rows_out, x.shape[1]), jnp.float32),
                               grid=(x.shape[1] // 32,), in_specs=[pl.BlockSpec((rows_in, 32), lambda i: (0, i))],
-                              out_specs=pl.BlockSpec((rows_out, 32), lambda i: (0, i)), interpret=interpret, **kw)(x)
+                              out_specs=pl.BlockSpec((rows_out, 32), lambda i: (0, i)),
+                              compiler_params=plt.CompilerParams(num_warps=1, num_stages=1))(x)
     return call
 
 
-def _chain_call(N, interpret=False):
+def _chain_call(N):
     """A straight chain of N row loads, t = 0.5 t + x[k] (one QP per thread, as the lanes kernels
     load): the smallest kernel whose Triton compile shows the Coalesce pass's growth."""
     def kernel(x_ref, o_ref):
@@ -119,10 +119,10 @@ def _chain_call(N, interpret=False):
             t = t * 0.5 + x_ref[k, :]
         o_ref[0, :] = t
 
-    return _per_thread_call(kernel, N, 1, interpret)
+    return _per_thread_call(kernel, N, 1)
 
 
-def _matvec_call(N, rolled, interpret=False):
+def _matvec_call(N, rolled):
     """t = S w for a k × k S (k = √N), one QP per thread, w loaded once into registers: every row
     unrolled (`rolled` False), or a fori_loop over the rows with a dynamic row index."""
     import jax
@@ -147,10 +147,10 @@ def _matvec_call(N, rolled, interpret=False):
             for i in range(k):
                 o_ref[i, :] = row(x_ref, w, i)
 
-    return _per_thread_call(kernel, k + k * k, k, interpret), k + k * k
+    return _per_thread_call(kernel, k + k * k, k), k + k * k
 
 
-def _specs(kernels, n, m, interpret=False, B=256, loads=()):
+def _specs(kernels, n, m, B=256, loads=()):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
     from mjx_loco.qp import fused
@@ -160,16 +160,16 @@ def _specs(kernels, n, m, interpret=False, B=256, loads=()):
     if "fused_loop" in kernels:
         st = _fused_settings()
         fn = lambda S, Bt, L, q, b, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
-            S, Bt, L, q, b, z, y, rv, lo, hi, sig[:, 0], st, interpret=interpret)
+            S, Bt, L, q, b, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
         out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
                                   (B, 1)], st.pallas_warps, ("fused_loop",))
     if "chain" in kernels:
         for N in loads:
-            out[f"chain_{N}"] = (_chain_call(N, interpret), [(N, B)], 1, (f"chain_{N}",))
+            out[f"chain_{N}"] = (_chain_call(N), [(N, B)], 1, (f"chain_{N}",))
     for name in ("matvec", "rowloop"):
         if name in kernels:
             for N in loads:
-                fn, rows = _matvec_call(N, name == "rowloop", interpret)
+                fn, rows = _matvec_call(N, name == "rowloop")
                 out[f"{name}_{N}"] = (fn, [(rows, B)], 1, (f"{name}_{N}",))
     return out
 
