@@ -257,3 +257,20 @@ def test_loop_kernel_lowers_to_triton(n, m, matvec, lower_triton):
     B = 3
     shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m), (B,)]
     assert lower_triton(one, shapes) == [True]
+
+
+def test_loop_kernel_operands_padded_in_columns_only():
+    """Session 22: loop_call pads only the matrices' columns (S to (m, M), L⁻¹Aᵀ to (n, M), L⁻¹ to
+    (n, N)) and hands the vectors over unpadded; the kernel masks the rows. A 64 × 64 operand at
+    the closed chain's n 38 / m 42 would mean the XLA pad pass and the kernel's reads are back to
+    the full tiles (48 kB per QP instead of 30 kB)."""
+    n, m, B = 38, 42, 2
+    st = QPSettings.warm(50, loop="pallas", matvec="symmetric")
+    args = [np.zeros(s, np.float32) for s in [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, m), (B, m),
+                                              (B, m), (B, m), (B, m), (B,)]]
+    jaxpr = jax.make_jaxpr(lambda *a: fused.loop_call(*a, st, interpret=True))(*args)
+    [eqn] = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "pallas_call"]
+    shapes = [tuple(v.aval.shape) for v in eqn.invars]
+    assert shapes[:3] == [(B, m, 64), (B, n, 64), (B, n, 64)]
+    assert shapes[3:10] == [(B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m)]
+    assert [tuple(v.aval.shape) for v in eqn.outvars] == [(B, m), (B, m), (B, m), (B, n)]

@@ -442,21 +442,25 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
 # controller's setting since).
 
 def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
-                 zo_ref, yo_ref, ypo_ref, bo_ref, *, iters, prox_every, alpha, sym):
-    qs, b = qs_ref[...], b_ref[...]
-    z, y = z_ref[...], y_ref[...]
-    rho_vec, ls, us = rv_ref[...], l_ref[...], u_ref[...]
+                 zo_ref, yo_ref, ypo_ref, bo_ref, *, n, m, big, iters, prox_every, alpha, sym):
+    from jax.experimental.pallas import triton as plt
+
+    # Each block is a power-of-2 tile, and its rows past the array's true n or m are masked: not
+    # read, and set to the padding's value (0; or ρ = 1 and ±big for the free padded rows; loop_call)
+    rows = lambda ref, k: jax.lax.broadcasted_iota(jnp.int32, ref.shape, 0) < k     # noqa: E731
+    ld = lambda ref, k, other=0.0: plt.load(ref, mask=rows(ref, k), other=other)      # noqa: E731
+    qs, b = ld(qs_ref, n), ld(b_ref, n)
+    z, y = ld(z_ref, m), ld(y_ref, m)
+    rho_vec, ls, us = ld(rv_ref, m, 1.0), ld(l_ref, m, -big), ld(u_ref, m, big)
     sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
-    if sym:   # QPSettings.matvec="symmetric": L⁻¹Aᵀ and L⁻¹ loaded at each refresh only
-        S, Bt, X = S_ref[...], (lambda: Bt_ref[...]), (lambda: X_ref[...])
-    else:
-        S, Bt, X = S_ref[...], Bt_ref[...], X_ref[...]
+    S = ld(S_ref, m)
+    Bt, X = (lambda: ld(Bt_ref, n)), (lambda: ld(X_ref, n))
+    if not sym:   # QPSettings.matvec="symmetric" loads L⁻¹Aᵀ and L⁻¹ at each refresh only
+        Bt, X = Bt(), X()
     z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha,
                                 sym=sym)
-    zo_ref[...] = z
-    yo_ref[...] = y
-    ypo_ref[...] = y_prev
-    bo_ref[...] = b
+    for ref, v, k in ((zo_ref, z, m), (yo_ref, y, m), (ypo_ref, y_prev, m), (bo_ref, b, n)):
+        plt.store(ref, v, mask=rows(ref, k))
 
 
 def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpret=None):
@@ -464,7 +468,19 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
     updates) on flat float32 batches of admm._factor's products: S (B,m,m), Bt = L⁻¹Aᵀ (B,n,m),
     Linv (B,n,n), the scaled q (B,n), b (B,n), the scaled iterate z, y (B,m), rho_vec, ls, us
     (B,m), σ (B,). Returns (z, y, y_prev, b), as admm._solve_flat's loop leaves them.
-    `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere."""
+    `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere.
+
+    Padding (session 22): the wrapper pads only the matrices' columns, to the tiles' power-of-2
+    widths, with zeros (S to (m, M), L⁻¹Aᵀ to (n, M), L⁻¹ to (n, N)). Their rows, and the vectors,
+    go in unpadded: each program's block is the whole tile, and the kernel masks the rows past the
+    true n or m. Two reasons:
+    - Bytes. At n 38 / m 42 the pad pass writes 30 kB per QP instead of the 48 kB of 64 × 64
+      tiles, and the kernel reads 40 kB instead of 64 kB (S once, L⁻¹Aᵀ twice, L⁻¹ once).
+    - The rows stay 16-byte aligned. Masking the columns too (no pad pass at all) made Triton pick
+      2-wide loads and a layout whose loop body had 112 shuffles per pair of iterations, against
+      72 before. This form has 56 shuffles, 350 instructions against 409, and 207 registers
+      against 254 (ptxas for sm_90 via experiments/triton_offline.py; BENCHMARKS.md, session 22).
+    These are static counts. The kernel has not been timed in this form on a GPU."""
     from jax.experimental import pallas as pl
 
     Bn, n = qs.shape
@@ -473,17 +489,19 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
     f32 = jnp.float32
     big = float(settings.inf_bound)
 
-    # padded rows: free (±big), ρ = 1, S = 0 there, so their z and y stay 0; padded columns: 0
-    args = (_pad(S, (M, M)), _pad(Bt, (N, M)), _pad(Linv, (N, N)), _pad(qs, (N,)), _pad(b, (N,)),
-            _pad(z, (M,)), _pad(y, (M,)), _pad(rho_vec, (M,), 1.0), _pad(ls, (M,), -big), _pad(us, (M,), big),
-            jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)))
+    # padded rows (masked in the kernel): free (±big), ρ = 1, S = 0 there, so their z and y
+    # stay 0; padded columns: 0
+    args = ((_pad(S, (m, M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
+            + tuple(a.astype(f32) for a in (qs, b, z, y, rho_vec, ls, us))
+            + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)),))
     interpret, vec, mat, kw = _program_specs(settings, interpret)
-    kernel = functools.partial(_loop_kernel, iters=int(settings.iters), prox_every=int(settings.prox_every),
-                               alpha=float(settings.alpha), sym=settings.matvec == "symmetric")
-    zo, yo, ypo, bo = pl.pallas_call(
+    kernel = functools.partial(_loop_kernel, n=n, m=m, big=big, iters=int(settings.iters),
+                               prox_every=int(settings.prox_every), alpha=float(settings.alpha),
+                               sym=settings.matvec == "symmetric")
+    return pl.pallas_call(
         kernel,
-        out_shape=(jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, M), f32),
-                   jax.ShapeDtypeStruct((Bn, M), f32), jax.ShapeDtypeStruct((Bn, N), f32)),
+        out_shape=(jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, m), f32),
+                   jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, n), f32)),
         grid=(Bn,),
         in_specs=[mat(M, M), mat(N, M), mat(N, N), vec(N), vec(N), vec(M), vec(M), vec(M), vec(M), vec(M),
                   vec(_NSTAT)],
@@ -492,4 +510,3 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
         name="mjx_loco_qp_loop",
         **kw,
     )(*args)
-    return zo[:, :m], yo[:, :m], ypo[:, :m], bo[:, :n]
