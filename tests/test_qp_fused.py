@@ -183,12 +183,15 @@ def test_fused_kernel_lowers_to_triton(n, m, lower_triton):
 # --- QPSettings.loop="pallas": XLA's setup, the iterations as one kernel per QP ---------------
 
 @pytest.mark.parametrize("n,m,kw", [(20, 30, {}), (33, 70, {"triangular": "blocked"}),
-                                    (20, 30, {"matvec": "symmetric", "prox_every": 7})])
+                                    (20, 30, {"matvec": "symmetric", "prox_every": 7}),
+                                    (17, 30, {"prox_every": 0})])
 def test_loop_kernel_matches_xla_loop(n, m, kw):
     """Same setup program, same iteration: the loop kernel's iterates equal XLA's up to float32
     summation order (a dropped proximal refresh, a wrong segment count or a padding leak moves x
     by far more than 1e-4 after 30 iterations). matvec="symmetric" (iterations in S w / Sᵀ w
-    pairs, XLA's loop as einsum) with segments of 7: odd segment lengths take the unpaired step."""
+    pairs, XLA's loop as einsum) with segments of 7: odd segment lengths take the unpaired step.
+    prox_every=0 (one segment, no refresh): the kernel's b out is the setup's b, which x needs.
+    n 17, 20, 33: the refresh's row chunks (_REFRESH_ROWS) end part-way through a chunk."""
     arrs = _f32(_random_qps(np.random.default_rng(n + 1), 5, n, m))
     kw = {"prox_every": 10} | kw
     a = solve(*arrs, QPSettings.warm(ITERS, **kw))

@@ -134,13 +134,9 @@ def _schedule(run, refresh, carry, iters, prox_every):
     return carry
 
 
-def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha, sym=False):
-    """Inside a kernel: `iters` condensed ADMM iterations (admm._admm_loop's body) in segments of
-    `prox_every`, each later segment after a proximal-centre refresh (admm._solve_flat's prox:
-    x_c = x̃(ρz - y), b = L⁻¹(q - σ x_c), c = -(L⁻¹Aᵀ)ᵀ b), as the XLA path schedules them.
-    X = L⁻¹, Bt = L⁻¹Aᵀ, S = Btᵀ Bt (each an array, or a zero-argument callable that loads it:
-    the loop kernel loads Bt and L⁻¹ only at a refresh, so they hold no registers through the
-    iterations). Returns (z, y, y_prev, b).
+def _runner(S, rho_vec, ls, us, alpha, sym):
+    """Inside a kernel: run(k, carry), k condensed ADMM iterations (admm._admm_loop's body) on
+    carry = (z, y, y_prev, r, c), with c = -A K⁻¹ q_eff; r is the refresh's own state, untouched.
 
     sym (QPSettings.matvec="symmetric"): the iterations run in pairs, S w by a reduction over
     S's rows, then Sᵀ w over its columns (S is symmetric, so the algebra is the same). A
@@ -148,16 +144,14 @@ def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, al
     axes hands each matvec's output to the next in the layout it already has, where the
     one-axis form must move the vector across the program's threads every iteration."""
     inv_rho = 1.0 / rho_vec
-    get = lambda a: a() if callable(a) else a      # noqa: E731
-
     mv, mtv = _kmv, _kmtv
 
     def step(c, matvec):
-        z, y, _yp, b, cvec = c
-        zt = matvec(get(S), rho_vec * z - y) + cvec
+        z, y, _yp, r, cvec = c
+        zt = matvec(S, rho_vec * z - y) + cvec
         v = alpha * zt + (1.0 - alpha) * z
         zn = jnp.minimum(jnp.maximum(v + inv_rho * y, ls), us)
-        return zn, y + rho_vec * (v - zn), y, b, cvec
+        return zn, y + rho_vec * (v - zn), y, r, cvec
 
     it = lambda _, c: step(c, mv)                                    # noqa: E731
     pair = lambda _, c: step(step(c, mv), mtv)                       # noqa: E731
@@ -168,16 +162,24 @@ def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, al
         if k // 2:
             c = jax.lax.fori_loop(0, k // 2, pair, c)
         return step(c, mv) if k % 2 else c
+    return run
+
+
+def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha, sym=False):
+    """Inside a kernel: `iters` condensed ADMM iterations in segments of `prox_every`, each later
+    segment after a proximal-centre refresh (admm._solve_flat's prox: x_c = x̃(ρz - y),
+    b = L⁻¹(q - σ x_c), c = -(L⁻¹Aᵀ)ᵀ b), as the XLA path schedules them. X = L⁻¹, Bt = L⁻¹Aᵀ,
+    S = Btᵀ Bt, all in registers (the whole-solve kernel). Returns (z, y, y_prev, b)."""
+    mv, mtv = _kmv, _kmtv
 
     def refresh(c):
         z, y, yp, b, _ = c
-        Btv, Xv = get(Bt), get(X)
-        xc = mtv(Xv, mv(Btv, rho_vec * z - y) - b)
-        b = mv(Xv, qs - sig * xc)
-        return z, y, yp, b, -mtv(Btv, b)
+        xc = mtv(X, mv(Bt, rho_vec * z - y) - b)
+        b = mv(X, qs - sig * xc)
+        return z, y, yp, b, -mtv(Bt, b)
 
-    carry = (z, y, y, b, -mtv(get(Bt), b))
-    z, y, y_prev, b, _ = _schedule(run, refresh, carry, iters, prox_every)
+    carry = (z, y, y, b, -mtv(Bt, b))
+    z, y, y_prev, b, _ = _schedule(_runner(S, rho_vec, ls, us, alpha, sym), refresh, carry, iters, prox_every)
     return z, y, y_prev, b
 
 
@@ -441,26 +443,80 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
 # 191.6 ns with 16 warps and 103.4 with 2 warps and the paired matvec (session 10, the
 # controller's setting since).
 
+# Rows of L⁻¹ and L⁻¹Aᵀ per chunk of the loop kernel's refresh: 8 × 64 floats, 8 registers a thread
+# at 2 warps. ptxas, 2 warps, n 38 / m 42: 128 registers at 8 rows and at 4, 148 at 16, 168 at 32.
+_REFRESH_ROWS = 8
+
+
 def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
                  zo_ref, yo_ref, ypo_ref, bo_ref, *, n, m, big, iters, prox_every, alpha, sym):
+    """The loop kernel: `iters` iterations from the XLA setup's S, L⁻¹Aᵀ, L⁻¹, with the proximal
+    refreshes of _segments in a form that holds neither L⁻¹Aᵀ nor L⁻¹ in registers.
+
+    Why (session 22): ptxas gave the loop alone 125 registers a thread (2 warps) and the kernel
+    with a whole-tile refresh 207, so the refresh set how many programs share an SM (4 at 207,
+    8 at ≤ 128) in a kernel that is bound by latency (BENCHMARKS.md). Here the refresh streams
+    L⁻¹ and L⁻¹Aᵀ through in chunks of _REFRESH_ROWS rows, in rolled loops (a dynamic chunk index,
+    so no load is hoisted ahead of its chunk): 128 registers. Every product contracts over the
+    chunk's rows or yields them, so no register vector is sliced. It carries p = L⁻ᵀ b, not b:
+      x_c = L⁻ᵀ (L⁻¹Aᵀ w - b) = Σ_k X_kᵀ (Bt_k w) - p,
+      b_k = X_k (q - σ x_c),  p = Σ_k X_kᵀ b_k,  c = -Σ_k Bt_kᵀ b_k,
+    for row chunks X_k of X = L⁻¹ and Bt_k of Bt = L⁻¹Aᵀ. Each chunk of b is stored as it is made;
+    the output keeps the last refresh's b."""
+    from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
     # Each block is a power-of-2 tile, and its rows past the array's true n or m are masked: not
     # read, and set to the padding's value (0; or ρ = 1 and ±big for the free padded rows; loop_call)
-    rows = lambda ref, k: jax.lax.broadcasted_iota(jnp.int32, ref.shape, 0) < k     # noqa: E731
-    ld = lambda ref, k, other=0.0: plt.load(ref, mask=rows(ref, k), other=other)      # noqa: E731
-    qs, b = ld(qs_ref, n), ld(b_ref, n)
+    rows = lambda shape, k, r0=0: jax.lax.broadcasted_iota(jnp.int32, shape, 0) + r0 < k    # noqa: E731
+    ld = lambda ref, k, other=0.0: plt.load(ref, mask=rows(ref.shape, k), other=other)       # noqa: E731
+    qs = ld(qs_ref, n)
     z, y = ld(z_ref, m), ld(y_ref, m)
     rho_vec, ls, us = ld(rv_ref, m, 1.0), ld(l_ref, m, -big), ld(u_ref, m, big)
     sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
     S = ld(S_ref, m)
-    Bt, X = (lambda: ld(Bt_ref, n)), (lambda: ld(X_ref, n))
-    if not sym:   # QPSettings.matvec="symmetric" loads L⁻¹Aᵀ and L⁻¹ at each refresh only
-        Bt, X = Bt(), X()
-    z, y, y_prev, b = _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, alpha,
-                                sym=sym)
-    for ref, v, k in ((zo_ref, z, m), (yo_ref, y, m), (ypo_ref, y_prev, m), (bo_ref, b, n)):
-        plt.store(ref, v, mask=rows(ref, k))
+    mv, mtv = _kmv, _kmtv
+
+    C = _REFRESH_ROWS
+    # Chunks past the true n are all padding: skipped. The trip count must not be a compile-time
+    # constant: LLVM would unroll the chunk loops and ptxas would then issue every chunk's loads
+    # at once (194 registers at 2 warps instead of 128). Adding program_id >> 30 keeps it
+    # uniform across the program and unknown to the compiler; it is 0 below 2^30 QPs, and a
+    # further chunk would be all masked rows anyway.
+    n_chunks = -(-n // C) + jax.lax.shift_right_logical(pl.program_id(0), 30)
+    zeros_N, zeros_M = qs - qs, rho_vec - rho_vec      # traced zeros (loop carries must be IR values)
+
+    def chunk(ref, k):                   # rows kC .. kC + C - 1 of a matrix (or vector) block
+        sub = ref.at[pl.ds(k * C, C)]
+        return plt.load(sub, mask=rows(sub.shape, n, k * C), other=0.0)
+
+    def put_b(k, bk):
+        sub = bo_ref.at[pl.ds(k * C, C)]
+        plt.store(sub, bk, mask=rows(sub.shape, n, k * C))
+
+    def with_b(bchunk):
+        """(p, c) from b, chunk by chunk: p = Σ X_kᵀ b_k, c = -Σ Bt_kᵀ b_k; b_k stored."""
+        def body(k, acc):
+            p, c = acc
+            bk = bchunk(k)
+            put_b(k, bk)
+            return p + mtv(chunk(X_ref, k), bk), c - mtv(chunk(Bt_ref, k), bk)
+        return jax.lax.fori_loop(0, n_chunks, body, (zeros_N, zeros_M))
+
+    def refresh(carry):
+        z, y, yp, p, _ = carry
+        w = rho_vec * z - y
+        xc = jax.lax.fori_loop(0, n_chunks, lambda k, a: a + mtv(chunk(X_ref, k), mv(chunk(Bt_ref, k), w)),
+                               zeros_N) - p
+        r = qs - sig * xc
+        p, c = with_b(lambda k: mv(chunk(X_ref, k), r))
+        return z, y, yp, p, c
+
+    p, c = with_b(lambda k: chunk(b_ref, k))
+    z, y, y_prev, _, _ = _schedule(_runner(S, rho_vec, ls, us, alpha, sym), refresh, (z, y, y, p, c),
+                                   iters, prox_every)
+    for ref, v in ((zo_ref, z), (yo_ref, y), (ypo_ref, y_prev)):
+        plt.store(ref, v, mask=rows(ref.shape, m))
 
 
 def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpret=None):
