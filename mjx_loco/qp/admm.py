@@ -135,8 +135,9 @@ class QPSettings:
     prox_every: int = 25             # refresh the proximal centre every k iterations (0 = only at ρ updates)
     unroll: int = 1                  # lax.fori_loop unroll factor (speed only)
     # "einsum" (batched dot) or "reduce" (multiply + sum): speed only. "symmetric": the loop kernel
-    # (loop="pallas") alternates S w and Sᵀ w between iterations (S is symmetric) and loads L⁻¹Aᵀ
-    # and L⁻¹ only at the proximal refreshes (qp/fused.py _segments); XLA's loop runs it as einsum.
+    # (loop="pallas") alternates S w and Sᵀ w between iterations (S is symmetric; qp/fused.py
+    # _runner); XLA's loop runs it as einsum. In either form the loop kernel loads L⁻¹Aᵀ and L⁻¹
+    # only at the proximal refreshes, in row chunks (qp/fused.py _loop_kernel, session 22).
     matvec: str = "einsum"
     # How _factor gets L⁻¹ and L⁻¹Aᵀ from L = chol(K): "trsm" (one batched triangular solve for
     # [Aᵀ, I], jax.scipy.linalg.solve_triangular) or "blocked" (L⁻¹ by recursive 2×2 blocking with

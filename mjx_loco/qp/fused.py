@@ -531,7 +531,8 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
     go in unpadded: each program's block is the whole tile, and the kernel masks the rows past the
     true n or m. Two reasons:
     - Bytes. At n 38 / m 42 the pad pass writes 30 kB per QP instead of the 48 kB of 64 × 64
-      tiles, and the kernel reads 40 kB instead of 64 kB (S once, L⁻¹Aᵀ twice, L⁻¹ once).
+      tiles, and each read of a matrix is 10 kB, not 16 kB. (The kernel reads S once, then L⁻¹Aᵀ
+      and L⁻¹ once at the start and twice per refresh, in row chunks: _loop_kernel.)
     - The rows stay 16-byte aligned. Masking the columns too (no pad pass at all) made Triton pick
       2-wide loads and a layout whose loop body had 112 shuffles per pair of iterations, against
       72 before. This form has 56 shuffles, 350 instructions against 409, and 207 registers
