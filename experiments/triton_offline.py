@@ -6,6 +6,7 @@ spending device time on a kernel.
                                            # bundles LLVM and ptxas
     python experiments/triton_offline.py [--kernels fused_loop,chain] [--n 38] [--m 42]
         [--loads 100,200,400] [--timeout 600] [--triton-python PATH] [--out DIR] [--force]
+        [--warps 1,2,4] [--matvec symmetric|einsum] [--fused-from OLD_FUSED_PY]
     python experiments/triton_offline.py --first-call ...    # on a GPU host: jax's own compile
 
 Why (session 21): the lanes kernels (qp/lanes.py, sessions 15-20: one QP per GPU thread in
@@ -21,7 +22,10 @@ pass. This tool times a kernel's compile before a device call does.
 Steps: the kernels are lowered for CUDA in this process (jax's Pallas lowering, as the test
 `lower_triton` fixture does); each Triton module is written to DIR/<name>.ttir and compiled by
 `--triton-python` (default: this interpreter) in a subprocess with a time limit, for sm_90 with
-the kernel's warps; ptxas -v (Triton's bundled one, sm_90a) then reports registers and spills.
+the kernel's warps (or each of --warps); ptxas -v (Triton's bundled one, sm_90a) then reports
+registers and spills, and cuobjdump's SASS gives each loop's instructions, shuffles, barriers and
+FMNMX (8 per iteration of the loop kernel). Session 22 found these static counts rank the loop
+kernel's measured warp sweep (BENCHMARKS.md): a screen before device time, not a timing.
 The jax on the device bundles its own Triton build, so its times can differ; the growth is the
 pass's algorithm, not this build's. Results: DIR/triton_offline.json.
 
@@ -72,6 +76,20 @@ if ptxas:
         res[key] = int(m.group(1)) if m else None
     if r.returncode:
         res["ptxas_error"] = r.stderr.strip().splitlines()[-1:]
+    cuobjdump = os.path.join(bindir, "cuobjdump")
+    if not r.returncode and os.path.exists(cuobjdump):
+        # each loop of the SASS (a backward branch): its instructions, shuffles, barriers and
+        # FMNMX (8 per ADMM iteration of the loop kernel: the box projection's min and max)
+        sass = subprocess.run([cuobjdump, "-sass", path + ".cubin"], capture_output=True, text=True).stdout
+        ins = [(int(a, 16), t) for a, t in re.findall(r"/\*([0-9a-f]{4,})\*/\s+(.*?);", sass)]
+        op = lambda t: re.split(r"[\s.]", t.split(None, 1)[1] if t.startswith("@") else t)[0]
+        loops = []
+        for a, t in ins:
+            b = re.search(r"BRA.*?0x([0-9a-f]+)", t)
+            if b and int(b.group(1), 16) < a:
+                body = [op(u) for x, u in ins if int(b.group(1), 16) <= x <= a]
+                loops.append({"instructions": len(body), **{k: body.count(k) for k in ("SHFL", "BAR", "FMNMX")}})
+        res.update(sass_instructions=len(ins), sass_loops=loops)
 print("RESULT " + json.dumps(res))
 """
 
@@ -88,11 +106,24 @@ def _bad(msg):
     sys.exit(2)
 
 
-def _fused_settings():
+def _fused_settings(matvec="symmetric"):
     """The loop kernel as control.tsid.controller_qp_settings runs it on a GPU (2 warps, paired
     matvec; built here without importing mujoco, so that the device check needs jax only)."""
     from mjx_loco.qp import QPSettings
-    return QPSettings.warm(50, loop="pallas", pallas_warps=2, matvec="symmetric")
+    return QPSettings.warm(50, loop="pallas", pallas_warps=2, matvec=matvec)
+
+
+def _fused_module(path=None):
+    """qp/fused.py, or another version of it from a file (`git show REV:mjx_loco/qp/fused.py`),
+    to compare a kernel before and after a change."""
+    if path is None:
+        from mjx_loco.qp import fused
+        return fused
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("fused_from_file", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def _per_thread_call(kernel, rows_in, rows_out):
@@ -150,15 +181,15 @@ def _matvec_call(N, rolled):
     return _per_thread_call(kernel, k + k * k, k), k + k * k
 
 
-def _specs(kernels, n, m, B=256, loads=()):
+def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    from mjx_loco.qp import fused
+    fused = _fused_module(fused_from) if "fused_loop" in kernels else None
 
     vec_n, vec_m = (B, n), (B, m)
     out = {}
     if "fused_loop" in kernels:
-        st = _fused_settings()
+        st = _fused_settings(matvec)
         fn = lambda S, Bt, L, q, b, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
             S, Bt, L, q, b, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
         out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
@@ -238,12 +269,15 @@ def _first_call(specs, n, m, timeout):
     return rows
 
 
-def _offline(specs, out, timeout, triton_python):
+def _offline(specs, out, timeout, triton_python, warps_list=()):
+    """Each module compiled at its own warps, or at each of `warps_list` (rows <name>_w<k>)."""
     t = time.time()
     mods = _lower(specs)
     print(f"lowered {len(mods)} module(s) in {time.time() - t:.1f} s", flush=True)
     rows = {}
-    for name, (text, warps) in mods.items():
+    jobs = [(f"{name}_w{w}" if warps_list else name, text, w)
+            for name, (text, warps) in mods.items() for w in (warps_list or (warps,))]
+    for name, text, warps in jobs:
         path = out / f"{name}.ttir"
         path.write_text(text)
         row = {"mlir_lines": text.count("\n"), "scf_for": text.count("scf.for"), "num_warps": warps}
@@ -278,6 +312,12 @@ def main(argv=None):
                     help="row loads of each chain kernel (matvec, rowloop: k² of a k × k matvec)")
     ap.add_argument("--timeout", type=int, default=600, help="seconds per kernel's Triton compile")
     ap.add_argument("--triton-python", default=sys.executable, help="a Python that can import triton")
+    ap.add_argument("--warps", default="", help="comma-separated Triton warps to compile each module at "
+                    "(default: the kernel's own; offline only)")
+    ap.add_argument("--matvec", default="symmetric", choices=("symmetric", "einsum"),
+                    help="fused_loop's QPSettings.matvec (default: the controller's, symmetric)")
+    ap.add_argument("--fused-from", default=None,
+                    help="fused_loop from this copy of qp/fused.py, e.g. `git show REV:mjx_loco/qp/fused.py`")
     ap.add_argument("--first-call", action="store_true",
                     help="on a GPU host: time jax's own compile of each kernel instead (no pip triton)")
     ap.add_argument("--out", default="runs/triton_offline", help="directory for the modules and the JSON")
@@ -297,10 +337,18 @@ def main(argv=None):
         _bad(f"--n {a.n} --m {a.m}; both must be >= 1")
     if a.timeout < 1:
         _bad(f"--timeout {a.timeout}; must be >= 1")
+    try:
+        warps_list = tuple(int(w) for w in a.warps.split(",") if w)
+    except ValueError:
+        warps_list = (0,)
+    if any(w < 1 or w & (w - 1) for w in warps_list):
+        _bad(f"--warps={a.warps!r}; must be comma-separated powers of 2")
+    if a.fused_from is not None and not pathlib.Path(a.fused_from).is_file():
+        _bad(f"--fused-from {a.fused_from}: no such file")
     out = pathlib.Path(a.out)
     if (out / "triton_offline.json").exists() and not a.force:
         _bad(f"--out {out} already has triton_offline.json; pass --force to overwrite it, or another --out")
-    specs = _specs(kernels, a.n, a.m, loads=loads)
+    specs = _specs(kernels, a.n, a.m, loads=loads, matvec=a.matvec, fused_from=a.fused_from)
     if a.first_call:
         rows = _first_call(specs, a.n, a.m, a.timeout)
         res = {"mode": "first-call (jax's compile on this host's GPU, 16384 QPs)"}
@@ -310,7 +358,7 @@ def main(argv=None):
         if r.returncode:
             _bad(f"--triton-python {a.triton_python} cannot import triton; `pip install triton` into it")
         out.mkdir(parents=True, exist_ok=True)
-        rows = _offline(specs, out, a.timeout, a.triton_python)
+        rows = _offline(specs, out, a.timeout, a.triton_python, warps_list)
         res = {"mode": "offline (pip triton, no GPU)", "triton": r.stdout.strip(), "target": "cuda sm_90 (ptxas sm_90a)"}
     res.update(n=a.n, m=a.m, date=time.strftime("%Y-%m-%d"), host_cpus=os.cpu_count(), rows=rows)
     out.mkdir(parents=True, exist_ok=True)

@@ -45,3 +45,20 @@ def test_lower_triton_rejects_a_long_straight_chain(lower_triton):
 
     with pytest.raises(AssertionError, match="Triton module has 152 loads and stores"):
         lower_triton(triton_offline._chain_call(150), [(3, 150, 64)])
+
+
+def test_fused_loop_from_another_copy_of_fused_py_and_bad_warps(tmp_path):
+    """--fused-from lowers the loop kernel from a copy of qp/fused.py (a before/after comparison):
+    a copy whose loop kernel differs gives a different module. --warps takes powers of 2 only."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    src = (root / "mjx_loco" / "qp" / "fused.py").read_text()
+    changed = tmp_path / "fused.py"
+    changed.write_text(src.replace("_REFRESH_ROWS = 8", "_REFRESH_ROWS = 16"))
+    now = triton_offline._lower(triton_offline._specs(["fused_loop"], 38, 42))["fused_loop"][0]
+    other = triton_offline._lower(triton_offline._specs(["fused_loop"], 38, 42, fused_from=str(changed)))
+    assert other["fused_loop"][0] != now and "_REFRESH_ROWS = 8" in src
+    tool = str(root / "experiments" / "triton_offline.py")
+    r = subprocess.run([sys.executable, tool, "--warps", "2,3", "--out", str(tmp_path / "o")], capture_output=True,
+                       text=True, cwd=root)
+    assert r.returncode == 2
+    assert r.stderr.strip() == "triton_offline: --warps='2,3'; must be comma-separated powers of 2"
