@@ -345,6 +345,12 @@ def main(argv=None):
         _bad(f"--warps={a.warps!r}; must be comma-separated powers of 2")
     if a.fused_from is not None and not pathlib.Path(a.fused_from).is_file():
         _bad(f"--fused-from {a.fused_from}: no such file")
+    # --first-call's child compiles the tree's kernel at its settings' warps and matvec, so these
+    # options would be silently ignored there: refuse them rather than report the wrong kernel.
+    offline_only = [f for f, on in (("--warps", bool(warps_list)), ("--matvec", a.matvec != "symmetric"),
+                                    ("--fused-from", a.fused_from is not None)) if on]
+    if a.first_call and offline_only:
+        _bad(f"--first-call with {', '.join(offline_only)}; those are offline only (drop them or --first-call)")
     out = pathlib.Path(a.out)
     if (out / "triton_offline.json").exists() and not a.force:
         _bad(f"--out {out} already has triton_offline.json; pass --force to overwrite it, or another --out")

@@ -62,3 +62,15 @@ def test_fused_loop_from_another_copy_of_fused_py_and_bad_warps(tmp_path):
                        text=True, cwd=root)
     assert r.returncode == 2
     assert r.stderr.strip() == "triton_offline: --warps='2,3'; must be comma-separated powers of 2"
+
+
+def test_first_call_refuses_the_offline_only_options(tmp_path):
+    """--first-call compiles the tree's kernel at its own settings, so --warps / --matvec /
+    --fused-from there would be ignored: a one-line error names them, and nothing is written."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    tool = str(root / "experiments" / "triton_offline.py")
+    r = subprocess.run([sys.executable, tool, "--first-call", "--warps", "4", "--matvec", "einsum",
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, cwd=root)
+    assert r.returncode == 2 and not (tmp_path / "o").exists()
+    assert r.stderr.strip() == ("triton_offline: --first-call with --warps, --matvec; those are offline only "
+                                "(drop them or --first-call)")
