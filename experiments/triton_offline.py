@@ -33,7 +33,9 @@ Kernels (`--kernels`): `fused_loop` (qp/fused.py's loop kernel at the controller
 n × m from --n, --m: it compiles on the GPU in seconds, so it calibrates this host's times),
 `chain` (a straight chain of `--loads` row loads, one QP per thread: the growth alone) and
 `matvec` / `rowloop` (a k × k matvec, k² = `--loads`, with the vector in registers: unrolled, or
-with the row index dynamic in a loop, so that one row's k loads are emitted once).
+with the row index dynamic in a loop, so that one row's k loads are emitted once). `factor` and
+`factor_loop` are session 13's factor kernel and one-kernel solve (timed slower than XLA's setup,
+then removed): only with --fused-from a copy that has them, `git show cf4c826:mjx_loco/qp/fused.py`.
 """
 from __future__ import annotations
 
@@ -46,7 +48,10 @@ import subprocess
 import sys
 import time
 
-KERNELS = ("fused_loop", "chain", "matvec", "rowloop")
+KERNELS = ("fused_loop", "chain", "matvec", "rowloop", "factor", "factor_loop")
+# session 13's factor kernel and one-kernel solve, removed in session 14: only from a copy of
+# qp/fused.py that has them (`git show cf4c826:mjx_loco/qp/fused.py`, passed as --fused-from)
+_OLD_KERNELS = {"factor": "factor_call", "factor_loop": "factor_loop_call"}
 
 # runs under --triton-python: compile one .ttir and report
 _COMPILE = r"""
@@ -184,7 +189,7 @@ def _matvec_call(N, rolled):
 def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    fused = _fused_module(fused_from) if "fused_loop" in kernels else None
+    fused = _fused_module(fused_from) if {"fused_loop", *_OLD_KERNELS} & set(kernels) else None
 
     vec_n, vec_m = (B, n), (B, m)
     out = {}
@@ -194,6 +199,21 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
             S, Bt, L, q, b, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
         out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
                                   (B, 1)], st.pallas_warps, ("fused_loop",))
+    # the controller's σ and max_cond, as admm passed them; the kernels' tiles are 16 wide, so
+    # their own padding to 16⌈n/16⌉ × 16⌈m/16⌉ happens inside the call
+    st = _fused_settings(matvec)
+    if _OLD_KERNELS.keys() & set(kernels):
+        import jax.numpy as jnp
+        from mjx_loco.qp import admm
+        sig, mc = st.sigma, admm._max_cond(st, jnp.float32)
+    if "factor" in kernels:
+        fn = lambda P, q, xc, A, rv: fused.factor_call(P, q, xc, A, rv, sig, mc, st, interpret=False)  # noqa: E731
+        out["factor"] = (fn, [(B, n, n), vec_n, vec_n, (B, m, n), vec_m], st.pallas_warps, ("factor",))
+    if "factor_loop" in kernels:
+        fn = lambda P, q, xc, A, rv, lo, hi, z, y: fused.factor_loop_call(  # noqa: E731
+            P, q, xc, A, rv, lo, hi, z, y, sig, mc, st, interpret=False)
+        out["factor_loop"] = (fn, [(B, n, n), vec_n, vec_n, (B, m, n)] + [vec_m] * 5, st.pallas_warps,
+                              ("factor_loop",))
     if "chain" in kernels:
         for N in loads:
             out[f"chain_{N}"] = (_chain_call(N), [(N, B)], 1, (f"chain_{N}",))
@@ -345,6 +365,10 @@ def main(argv=None):
         _bad(f"--warps={a.warps!r}; must be comma-separated powers of 2")
     if a.fused_from is not None and not pathlib.Path(a.fused_from).is_file():
         _bad(f"--fused-from {a.fused_from}: no such file")
+    for k in _OLD_KERNELS.keys() & set(kernels):
+        if a.fused_from is None or f"def {_OLD_KERNELS[k]}(" not in pathlib.Path(a.fused_from).read_text():
+            _bad(f"--kernels {k} needs --fused-from a qp/fused.py with {_OLD_KERNELS[k]} "
+                 "(`git show cf4c826:mjx_loco/qp/fused.py`)")
     # --first-call's child compiles the tree's kernel at its settings' warps and matvec, so these
     # options would be silently ignored there: refuse them rather than report the wrong kernel.
     offline_only = [f for f, on in (("--warps", bool(warps_list)), ("--matvec", a.matvec != "symmetric"),

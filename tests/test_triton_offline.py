@@ -30,7 +30,8 @@ def test_bad_input_is_a_one_line_error_and_overwrites_nothing(tmp_path):
     tool = str(root / "experiments" / "triton_offline.py")
     r = subprocess.run([sys.executable, tool, "--kernels", "lanes"], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
-    assert r.stderr.strip() == "triton_offline: --kernels has 'lanes'; allowed: fused_loop, chain, matvec, rowloop"
+    assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, chain, matvec, "
+                                "rowloop, factor, factor_loop")
     (tmp_path / "triton_offline.json").write_text("{}")
     r = subprocess.run([sys.executable, tool, "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2 and (tmp_path / "triton_offline.json").read_text() == "{}"
@@ -74,3 +75,16 @@ def test_first_call_refuses_the_offline_only_options(tmp_path):
     assert r.returncode == 2 and not (tmp_path / "o").exists()
     assert r.stderr.strip() == ("triton_offline: --first-call with --warps, --matvec; those are offline only "
                                 "(drop them or --first-call)")
+
+
+def test_the_removed_factor_kernels_need_an_old_copy_of_fused_py(tmp_path):
+    """`factor` / `factor_loop` (session 13's kernels, removed in session 14) exist only in an old
+    qp/fused.py: without a --fused-from copy that defines them, a one-line error says where."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    tool = str(root / "experiments" / "triton_offline.py")
+    for extra in ([], ["--fused-from", str(root / "mjx_loco" / "qp" / "fused.py")]):
+        r = subprocess.run([sys.executable, tool, "--kernels", "factor", "--out", str(tmp_path / "o"), *extra],
+                           capture_output=True, text=True, cwd=root)
+        assert r.returncode == 2 and not (tmp_path / "o").exists()
+        assert r.stderr.strip() == ("triton_offline: --kernels factor needs --fused-from a qp/fused.py with "
+                                    "factor_call (`git show cf4c826:mjx_loco/qp/fused.py`)")
