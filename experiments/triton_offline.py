@@ -193,15 +193,14 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
 
     vec_n, vec_m = (B, n), (B, m)
     out = {}
+    st = _fused_settings(matvec)
     if "fused_loop" in kernels:
-        st = _fused_settings(matvec)
         fn = lambda S, Bt, L, q, b, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
             S, Bt, L, q, b, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
         out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
                                   (B, 1)], st.pallas_warps, ("fused_loop",))
     # the controller's σ and max_cond, as admm passed them; the kernels' tiles are 16 wide, so
     # their own padding to 16⌈n/16⌉ × 16⌈m/16⌉ happens inside the call
-    st = _fused_settings(matvec)
     if _OLD_KERNELS.keys() & set(kernels):
         import jax.numpy as jnp
         from mjx_loco.qp import admm
