@@ -336,7 +336,8 @@ def main(argv=None):
     ap.add_argument("--matvec", default="symmetric", choices=("symmetric", "einsum"),
                     help="fused_loop's QPSettings.matvec (default: the controller's, symmetric)")
     ap.add_argument("--fused-from", default=None,
-                    help="fused_loop from this copy of qp/fused.py, e.g. `git show REV:mjx_loco/qp/fused.py`")
+                    help="fused_loop (and factor, factor_loop) from this copy of qp/fused.py, e.g. "
+                         "`git show REV:mjx_loco/qp/fused.py`")
     ap.add_argument("--first-call", action="store_true",
                     help="on a GPU host: time jax's own compile of each kernel instead (no pip triton)")
     ap.add_argument("--out", default="runs/triton_offline", help="directory for the modules and the JSON")
