@@ -109,7 +109,8 @@ def _parse(argv):
                    help="comma-separated Triton warps per program for extra loop-kernel rows loopk-wK "
                         "(the 'loopk' row keeps the controller's own; default: none)")
     p.add_argument("--loop-sym", action="store_true",
-                   help="also time the loop kernel with QPSettings.matvec='symmetric' (rows loopk-sym*)")
+                   help="also time the loop kernel with the other QPSettings.matvec: rows loopk-sym* "
+                        "('symmetric') when the settings' own is not symmetric, else loopk-einsum*")
     p.add_argument("--warm-scaling", action=argparse.BooleanOptionalAction, default=None,
                    help="warm XLA rows: one Ruiz step from the previous solution's equilibration (QPSettings "
                         "scaling=1, warm_scaling=True), or with --no-warm-scaling OSQP's 10 from the identity "
@@ -336,9 +337,12 @@ def _main(argv: Sequence[str] | None = None) -> None:
     # (QPSettings.loop="pallas"; XLA's setup, so it keeps the warm-started scaling)
     loop_s = {"loopk": dataclasses.replace(warm_s, loop="pallas").validate()} if "pallas" in a.warm_backends else {}
     if loop_s:   # the loop kernel at other warp counts (Triton num_warps = QPSettings.pallas_warps),
-        # and with --loop-sym its matvec="symmetric" form (alternating S w / Sᵀ w, lazy L⁻¹ loads)
+        # and with --loop-sym the other matvec form. The controller's own is "symmetric" since
+        # session 10, so comparing against it needs "einsum": a "-sym" row would time the same
+        # program twice (session 27's H100 run did, under two names).
         base_l = loop_s["loopk"]
-        forms = [("", base_l.matvec)] + ([("-sym", "symmetric")] if a.loop_sym else [])
+        other = ("-einsum", "einsum") if base_l.matvec == "symmetric" else ("-sym", "symmetric")
+        forms = [("", base_l.matvec)] + ([other] if a.loop_sym else [])
         loop_s = {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
                       base_l, matvec=mv, pallas_warps=base_l.pallas_warps if w is None else w).validate()
                   for tag, mv in forms for w in [None] + list(a.loop_warps)}

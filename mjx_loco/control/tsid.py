@@ -736,8 +736,9 @@ def controller_qp_settings(iters: int = 50, **kw):
     99.8 % at 0.526 m/s with a mean residual of 3.1e-4 (BENCHMARKS.md, docs/RESULTS.md).
     - `pallas_warps=2, matvec="symmetric"` (session 10): the loop kernel with 2 Triton warps per
       program instead of 16, its iterations in S w / Sᵀ w pairs and L⁻¹Aᵀ, L⁻¹ loaded only at the
-      proximal refreshes (qp/fused.py _loop_kernel; in row chunks since session 22, untimed on a
-      GPU). On an H100, 16384 closed-chain single-stance QPs: 3.36M QPs/s against 2.57M
+      proximal refreshes (qp/fused.py _loop_kernel; in row chunks since session 22: on an H100
+      in session 27, 2.84M against 2.62M QPs/s in one bench.qp call, whose old-kernel figure was
+      below session 10's). On an H100, 16384 closed-chain single-stance QPs: 3.36M QPs/s against 2.57M
       (bench.qp, one run, warps 1-16 with and without the pairs); the closed-chain env at 1024 /
       4096 / 8192 envs 0.800 / 0.757 / 0.708 of bare physics against 0.776 / 0.691 / 0.677
       (a second run: 4096 0.726, 8192 0.721). On the CPU neither changes

@@ -441,7 +441,8 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
 # (H100), so ~170 ns saved of the controller's ~600. Measured (H100, experiments/setup_breakdown.py,
 # 16384 QPs): 174.7 ns at n 50 / m 58 with 16 warps (session 9); at the controller's n 38 / m 42,
 # 191.6 ns with 16 warps and 103.4 with 2 warps and the paired matvec (session 10, the
-# controller's setting since).
+# controller's setting since). Session 22's column padding and chunked refresh (below), timed
+# alternately in one call (session 27, H100): 82-92 ns against 105-107 before them.
 
 # Rows of L⁻¹ and L⁻¹Aᵀ per chunk of the loop kernel's refresh: 8 × 64 floats, 8 registers a thread
 # at 2 warps. ptxas, 2 warps, n 38 / m 42: 128 registers at 8 rows and at 4, 148 at 16, 168 at 32.
