@@ -448,6 +448,24 @@ def test_bench_quick(tmp_path):
     assert row["cold"]["qps_per_s"] > 0
 
 
+
+def test_bench_loop_rows_time_the_other_matvec_form():
+    """bench.qp --loop-sym adds the loop kernel in the other matvec form: einsum when the
+    settings' own is already symmetric (the controller's since session 10), else symmetric. No
+    two rows may hold the same settings, or a comparison times one program twice (session 27)."""
+    import dataclasses
+    from mjx_loco.bench import qp as bench
+
+    for own, other, tag in (("symmetric", "einsum", "-einsum"), ("einsum", "symmetric", "-sym")):
+        warm = dataclasses.replace(QPSettings.warm(50), matvec=own, pallas_warps=2)
+        rows = bench._loop_settings(warm, [1, 4], True)
+        assert set(rows) == {"loopk", "loopk-w1", "loopk-w4", f"loopk{tag}", f"loopk{tag}-w1", f"loopk{tag}-w4"}
+        assert rows["loopk"].matvec == own and rows[f"loopk{tag}-w4"].matvec == other
+        assert rows[f"loopk{tag}"].pallas_warps == 2 and rows["loopk-w1"].pallas_warps == 1
+        assert all(r.loop == "pallas" for r in rows.values())
+        assert len({dataclasses.astuple(r) for r in rows.values()}) == len(rows)
+    assert set(bench._loop_settings(QPSettings.warm(50), [], False)) == {"loopk"}
+
 def _hills_fall_qp():
     from pathlib import Path
     with np.load(Path(__file__).parent / "data" / "tsid_qp_hills_fall.npz") as f:

@@ -47,6 +47,7 @@ Writes DIR/qp_bench.json (default runs/bench-qp) after every batch size and prin
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import platform
 import time
@@ -297,6 +298,21 @@ def _time_solve(fn, args, reps):
     return out, first, float(np.median(ts)), ts
 
 
+def _loop_settings(warm_s, loop_warps=(), other_form=False):
+    """The loop-kernel rows: "loopk" is the warm XLA row's settings with the iterations as one
+    Pallas kernel per QP (QPSettings.loop="pallas"; XLA's setup, so it keeps the warm-started
+    scaling); "loopk-wK" the same at K Triton warps per program; with other_form (--loop-sym) the
+    same rows in the other matvec form. The controller's own form is "symmetric" since session 10,
+    so comparing against it needs "einsum" (rows loopk-einsum*): a "-sym" row would time the same
+    program twice, as session 27's H100 run did under two names."""
+    base = dataclasses.replace(warm_s, loop="pallas").validate()
+    other = ("-einsum", "einsum") if base.matvec == "symmetric" else ("-sym", "symmetric")
+    forms = [("", base.matvec)] + ([other] if other_form else [])
+    return {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
+                base, matvec=mv, pallas_warps=base.pallas_warps if w is None else w).validate()
+            for tag, mv in forms for w in [None] + list(loop_warps)}
+
+
 def _main(argv: Sequence[str] | None = None) -> None:
     a = _parse(argv)
     out = Path(a.out)
@@ -314,8 +330,6 @@ def _main(argv: Sequence[str] | None = None) -> None:
     bw, bw_src = _bandwidth(dev_name, a.bandwidth)
     cold_s = QPSettings()
     warm_s, warm_src = controller_settings(a.warm_iters)
-    import dataclasses
-
     # the "warm" rows: the XLA program, XLA's loop too (the controller's loop="auto" runs the loop
     # kernel on a GPU: that is the "loopk" row)
     warm_s = dataclasses.replace(warm_s, backend="xla", loop="xla")
@@ -333,19 +347,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
     if speed:
         cold_s = dataclasses.replace(cold_s, **speed).validate()
         warm_s = dataclasses.replace(warm_s, **speed).validate()
-    # "loopk": the warm XLA row's settings with the iterations as one Pallas kernel per QP
-    # (QPSettings.loop="pallas"; XLA's setup, so it keeps the warm-started scaling)
-    loop_s = {"loopk": dataclasses.replace(warm_s, loop="pallas").validate()} if "pallas" in a.warm_backends else {}
-    if loop_s:   # the loop kernel at other warp counts (Triton num_warps = QPSettings.pallas_warps),
-        # and with --loop-sym the other matvec form. The controller's own is "symmetric" since
-        # session 10, so comparing against it needs "einsum": a "-sym" row would time the same
-        # program twice (session 27's H100 run did, under two names).
-        base_l = loop_s["loopk"]
-        other = ("-einsum", "einsum") if base_l.matvec == "symmetric" else ("-sym", "symmetric")
-        forms = [("", base_l.matvec)] + ([other] if a.loop_sym else [])
-        loop_s = {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
-                      base_l, matvec=mv, pallas_warps=base_l.pallas_warps if w is None else w).validate()
-                  for tag, mv in forms for w in [None] + list(a.loop_warps)}
+    loop_s = _loop_settings(warm_s, a.loop_warps, a.loop_sym) if "pallas" in a.warm_backends else {}
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),
