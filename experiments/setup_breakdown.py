@@ -77,6 +77,23 @@ def ruiz_rewriting(P, q, A, iters):
     return jax.lax.fori_loop(0, iters, step, (P, q, A, jnp.ones((B, n)), jnp.ones(A.shape[:2]), one))
 
 
+def random_qps(B, n, m, seed=0):
+    """B float32 QPs (256 distinct, tiled): P = GGᵀ/n + 0.01 I, a feasible box around A x* with
+    the first m // 6 rows equalities and the next m // 6 free below. The probes' common input."""
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(256, n, n))
+    P = G @ np.swapaxes(G, 1, 2) / n + 1e-2 * np.eye(n)
+    q = rng.normal(size=(256, n)) * 3
+    A = rng.normal(size=(256, m, n))
+    ax = np.einsum("bij,bj->bi", A, rng.normal(size=(256, n)))
+    lo, hi = ax - rng.uniform(0.1, 1, (256, m)), ax + rng.uniform(0.1, 1, (256, m))
+    kq = m // 6
+    lo[:, :kq] = hi[:, :kq] = ax[:, :kq]
+    lo[:, kq:2 * kq] = -np.inf
+    idx = np.arange(B) % 256
+    return tuple(jnp.asarray(x[idx], jnp.float32) for x in (P, q, A, lo, hi))
+
+
 def timed(fn, *args, reps=5):
     """(median s, first-call s) of fn(*args), as bench.qp times its solves."""
     _, first, med, _ = _time_solve(fn, args, reps)
@@ -99,18 +116,8 @@ def main(argv=None):
         if getattr(a, k) < 1:
             raise SystemExit(f"--{k} {getattr(a, k)} must be >= 1")
     B, n, m = a.batch, a.n, a.m
-    rng = np.random.default_rng(0)
-    G = rng.normal(size=(256, n, n))
-    P = G @ np.swapaxes(G, 1, 2) / n + 1e-2 * np.eye(n)
-    q = rng.normal(size=(256, n)) * 3
-    A = rng.normal(size=(256, m, n))
-    ax = np.einsum("bij,bj->bi", A, rng.normal(size=(256, n)))
-    lo, hi = ax - rng.uniform(0.1, 1, (256, m)), ax + rng.uniform(0.1, 1, (256, m))
+    P, q, A, lo, hi = random_qps(B, n, m)
     kq = m // 6
-    lo[:, :kq] = hi[:, :kq] = ax[:, :kq]
-    lo[:, kq:2 * kq] = -np.inf
-    idx = np.arange(B) % 256
-    P, q, A, lo, hi = (jnp.asarray(x[idx], jnp.float32) for x in (P, q, A, lo, hi))
     rho_vec = jnp.full((B, m), 0.01, jnp.float32).at[:, :kq].set(10.0)
     eye = jnp.eye(n, dtype=jnp.float32)
 

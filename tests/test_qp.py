@@ -446,6 +446,7 @@ def test_bench_quick(tmp_path):
         assert key in row
     assert row["cold"]["nonfinite"] == 0 and row["warm"]["nonfinite"] == 0
     assert row["cold"]["qps_per_s"] > 0
+    assert row["cold"]["qps_per_s_stream"] > 0 and row["warm"]["qps_per_s_stream"] > 0
 
 
 

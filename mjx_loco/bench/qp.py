@@ -23,8 +23,10 @@ For each batch size it reports, for
       warm-started from the cold solution of a perturbed copy of each QP (q, l, u moved by
       about 1 %: one millisecond of closed loop), with rho = TSIDConfig().qp_rho on the
       controller's QPs (as tsid_step does; --warm-rho overrides),
-QPs/s (median of `--reps` timed calls after block_until_ready; the first call, which
-compiles, is reported apart), median / p99 of ||x - x_osqp||_inf / max(1, ||x_osqp||_inf)
+QPs/s two ways: per call (median of `--reps` timed calls, each blocked with
+block_until_ready; the first call, which compiles, is reported apart) and streamed (`--reps`
+calls back to back, blocked once: the device's throughput when the host queues ahead, as in a
+jitted training step), median / p99 of ||x - x_osqp||_inf / max(1, ||x_osqp||_inf)
 against OSQP at eps 1e-9, the number of non-finite entries and the flag counts.
 OSQP (C, one CPU core, default eps 1e-3, cold) is timed on `--osqp-n` QPs of the same pool.
 The "warm" rows run the XLA program (QPSettings.backend='xla'); with --warm-backends
@@ -298,6 +300,21 @@ def _time_solve(fn, args, reps):
     return out, first, float(np.median(ts)), ts
 
 
+def _time_stream(fn, args, reps):
+    """Seconds per call of `reps` calls issued back to back and blocked once at the end (after one
+    blocked warm-up call). The host then queues the next batch while the device runs the last,
+    as a jitted training step that calls the solver does; the per-call timing of _time_solve adds
+    the host's dispatch of every call (on an H100 in session 28, 1.6 ms per call of the
+    controller's warm solve at 16384 QPs, ~100 kernels: experiments/warm_gap.py)."""
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    outs = [fn(*args) for _ in range(reps)]
+    jax.block_until_ready(outs)
+    return (time.perf_counter() - t0) / reps
+
+
 def _loop_settings(warm_s, loop_warps=(), other_form=False):
     """The loop-kernel rows: "loopk" is the warm XLA row's settings with the iterations as one
     Pallas kernel per QP (QPSettings.loop="pallas"; XLA's setup, so it keeps the warm-started
@@ -430,6 +447,8 @@ def _main(argv: Sequence[str] | None = None) -> None:
             row["cold"] = dict(first_call_s=first, median_s=med, times_s=ts, qps_per_s=B / med,
                                **_stats(np.asarray(sol.x)[keep], r_ref.x[keep], np.asarray(sol.flags)[keep]))
             row["cold"]["nonfinite"] = int((~np.isfinite(np.asarray(sol.x))).sum())
+            row["cold"]["stream_s"] = _time_stream(cold_j, cur, a.reps)
+            row["cold"]["qps_per_s_stream"] = B / row["cold"]["stream_s"]
             # (b) warm: previous millisecond = cold solution of the perturbed QP
             prev_sol = jax.block_until_ready(cold_j(*old))
             wrho = prev_sol.rho if warm_rho is None else jnp.full_like(prev_sol.rho, warm_rho)
@@ -453,12 +472,15 @@ def _main(argv: Sequence[str] | None = None) -> None:
                 row[key] = dict(first_call_s=wfirst, median_s=wmed, times_s=wts, qps_per_s=B / wmed,
                                 **_stats(np.asarray(wsol.x)[keep], r_ref.x[keep], np.asarray(wsol.flags)[keep]))
                 row[key]["nonfinite"] = int((~np.isfinite(np.asarray(wsol.x))).sum())
+                row[key]["stream_s"] = _time_stream(fn, wargs, a.reps)
+                row[key]["qps_per_s_stream"] = B / row[key]["stream_s"]
                 # the warm start alone (no iterations would give this error): how much the iterations add
                 row[key]["start_err_median"] = _stats(np.asarray(prev_sol.x)[keep], r_ref.x[keep],
                                                       np.zeros(len(keep), np.int32))["err_median"]
                 # after each row, so a run cut short by a time limit keeps what it timed
                 write_json(out / "qp_bench.partial.json", dict(result, partial_row=row))
-                print(f"batch {B}: {key} {row[key]['qps_per_s']:.3g} QPs/s, err median "
+                print(f"batch {B}: {key} {row[key]['qps_per_s']:.3g} QPs/s per call, "
+                      f"{row[key]['qps_per_s_stream']:.3g} streamed, err median "
                       f"{row[key]['err_median']:.1e} (first call {wfirst:.1f} s)", flush=True)
             for key, _ in [("cold", None)] + variants:
                 fl = result["floor_cold"] if key == "cold" else result["floor_warm"]
@@ -498,9 +520,9 @@ def _table(result: dict, out: Path) -> None:
     print(f"OSQP C, 1 core, eps 1e-3 cold: {o['qps_per_s_solve']:.0f} QPs/s, median {o['iters_median']:.0f} it, "
           f"err median {o['err_vs_1e9']['err_median']:.1e} p99 {o['err_vs_1e9']['err_p99']:.1e}")
     print()
-    print("| batch | setting | QPs/s | first call s | err median | err p99 | non-finite | not conv. | "
-          "loop GB/s | of bandwidth |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| batch | setting | QPs/s per call | QPs/s streamed | first call s | err median | err p99 | non-finite | "
+          "not conv. | loop GB/s | of bandwidth |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     ff = result.get("floor_fused")
     if ff and result.get("fused_settings"):
         print(f"fused kernel floor: {ff['ops'] / 1e6:.2f} M ops and {ff['bytes'] / 1e3:.1f} kB per QP "
@@ -509,7 +531,8 @@ def _table(result: dict, out: Path) -> None:
         for key in [k for k in r if k in ("cold", "warm") or k.startswith(("fused", "loopk"))]:
             c = r[key]
             frac = "?" if c["frac_of_bandwidth"] is None else f"{100 * c['frac_of_bandwidth']:.0f}%"
-            print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c['first_call_s']:.1f} | "
+            print(f"| {r['batch']} | {key} | {c['qps_per_s']:.3g} | {c.get('qps_per_s_stream', float('nan')):.3g} | "
+                  f"{c['first_call_s']:.1f} | "
                   f"{c['err_median']:.1e} | {c['err_p99']:.1e} | {c['nonfinite']} | "
                   f"{c['flag_counts']['not_converged']} | {c['loop_bytes_per_s'] / 1e9:.0f} | {frac} |")
     for r in result["results"]:
