@@ -155,13 +155,14 @@ def main(argv=None):
     ctrl_fns = {f"loop_{lp}{'' if t == 'blocked' else '_' + t}": jax.jit(lambda P, q, A, l, u, w, lp=lp, t=t: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, loop=lp, triangular=t), warm=w).x)
         for t in ("blocked", "blocked_chol") for lp in ("xla", "pallas")}
-    loopk = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y, rho_vec,
+    zn = jnp.zeros((B, n))     # q and the proximal centre: b = 0, as F.b above
+    loopk = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, zn, zn, z, y, rho_vec,
                                                      lo, hi, F.sig, st)[:2])
     # session 10: the loop kernel as the controller runs it since (2 warps, matvec="symmetric":
     # paired S w / Sᵀ w, L⁻¹Aᵀ and L⁻¹ loaded at the refreshes only); and the controller's setting
     # at 1 iteration, i.e. its setup alone
     st_s10 = dataclasses.replace(st, matvec="symmetric", pallas_warps=2)
-    loopk_s10 = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, jnp.zeros((B, n)), F.b, z, y, rho_vec,
+    loopk_s10 = jax.jit(lambda F, z, y: fused.loop_call(F.S, F.Bt, F.Linv, zn, zn, z, y, rho_vec,
                                                          lo, hi, F.sig, st_s10)[:2])
     ctrl_fns["loop_pallas_blocked_chol_sym_w2"] = jax.jit(lambda P, q, A, l, u, w: admm.solve(
         P, q, A, l, u, dataclasses.replace(ctrl, loop="pallas", triangular="blocked_chol", matvec="symmetric",

@@ -195,8 +195,8 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     out = {}
     st = _fused_settings(matvec)
     if "fused_loop" in kernels:
-        fn = lambda S, Bt, L, q, b, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
-            S, Bt, L, q, b, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
+        fn = lambda S, Bt, L, q, xc, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
+            S, Bt, L, q, xc, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
         out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
                                   (B, 1)], st.pallas_warps, ("fused_loop",))
     # the controller's σ and max_cond, as admm passed them; the kernels' tiles are 16 wide, so

@@ -3,6 +3,8 @@
 Compilations dominate the run time, so every test reuses a few (shape, settings) pairs:
 random QPs of all kinds share one shape and are solved in one batched call.
 """
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -431,6 +433,26 @@ def test_bad_settings_and_shapes_raise():
     with pytest.raises(UsageError):
         solve(np.eye(3), np.zeros(3), np.ones((2, 3)), np.zeros(2), np.ones(2),
               warm=QPWarmStart(z=np.zeros(5), y=np.zeros(2)))
+
+
+def test_p_symmetric_uses_p_as_given(tsid_batch):
+    """QPSettings.p_symmetric (the controller's, session 28) skips (P + Pᵀ)/2: on a symmetric P it
+    solves the same QP; on a non-symmetric one the default solves its symmetric part and the
+    flag another QP (so the flag is honoured, not ignored)."""
+    b, _ = tsid_batch
+    P, q, A, l, u = (a[:6] for a in b.as_f32().arrays)
+    st = QPSettings.warm(100)
+    a0 = solve(P, q, A, l, u, st)
+    a1 = solve(P, q, A, l, u, dataclasses.replace(st, p_symmetric=True))
+    np.testing.assert_allclose(np.asarray(a1.x), np.asarray(a0.x), rtol=1e-4, atol=1e-5)
+    tri = np.tril(P) * 2 - np.eye(P.shape[-1]) * np.diagonal(P, axis1=-2, axis2=-1)[:, None, :]  # P's symmetric part = P
+    assert np.allclose(0.5 * (tri + np.swapaxes(tri, -1, -2)), P, atol=1e-5)
+    s0 = solve(tri, q, A, l, u, st)
+    s1 = solve(tri, q, A, l, u, dataclasses.replace(st, p_symmetric=True))
+    np.testing.assert_allclose(np.asarray(s0.x), np.asarray(a0.x), rtol=1e-4, atol=1e-5)
+    assert np.abs(np.asarray(s1.x) - np.asarray(a0.x)).max() > 1e-2
+    with pytest.raises(UsageError, match="p_symmetric='yes'; must be True or False"):
+        QPSettings(p_symmetric="yes").validate()
 
 
 def test_bench_quick(tmp_path):

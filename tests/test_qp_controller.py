@@ -54,6 +54,11 @@ def test_controller_qp_shapes_and_stances(batch):
     cfg = TSIDConfig()
     assert not cfg.normal_rows                           # the default since session 7
     _check_shapes_and_stances(b, cfg)
+    # P symmetric up to rounding: the controller's settings skip (P + Pᵀ)/2 (QPSettings.p_symmetric)
+    P = b.arrays[0]
+    assert np.abs(P - np.swapaxes(P, -1, -2)).max() <= 1e-6 * np.abs(P).max()
+    from mjx_loco.control.tsid import controller_qp_settings
+    assert controller_qp_settings().p_symmetric
     # same seed, same QPs
     b2 = controller_batch(NB, seed=0)
     for x, y in zip(b.arrays, b2.arrays):

@@ -190,7 +190,7 @@ def test_loop_kernel_matches_xla_loop(n, m, kw):
     summation order (a dropped proximal refresh, a wrong segment count or a padding leak moves x
     by far more than 1e-4 after 30 iterations). matvec="symmetric" (iterations in S w / Sᵀ w
     pairs, XLA's loop as einsum) with segments of 7: odd segment lengths take the unpaired step.
-    prox_every=0 (one segment, no refresh): the kernel's b out is the setup's b, which x needs.
+    prox_every=0 (one segment, no refresh): x̃ comes from the kernel's first b, made from x_c.
     n 17, 20, 33: the refresh's row chunks (_REFRESH_ROWS) end part-way through a chunk."""
     arrs = _f32(_random_qps(np.random.default_rng(n + 1), 5, n, m))
     kw = {"prox_every": 10} | kw
@@ -201,6 +201,25 @@ def test_loop_kernel_matches_xla_loop(n, m, kw):
     np.testing.assert_allclose(np.asarray(b.prim_res), np.asarray(a.prim_res), rtol=1e-3, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(b.flags), np.asarray(a.flags))
     assert np.asarray(b.z).shape == (5, m) and np.isfinite(np.asarray(b.y)).all()
+
+
+@pytest.mark.parametrize("prox_every", [0, 10])
+def test_loop_kernel_takes_the_proximal_centre_of_the_warm_start(prox_every):
+    """Since session 28 the kernel makes its first b = L⁻¹(q - σ x_c) from the warm start's x
+    itself, and x̃ at the end. With σ = 1 the proximal term is as large as the cost, so a kernel
+    that dropped x_c, or returned the x̃ of another b, would leave XLA's iterates far behind."""
+    arrs = _f32(_random_qps(np.random.default_rng(11), 4, 20, 30))
+    warm = QPWarmStart(x=np.random.default_rng(12).normal(size=(4, 20)).astype(np.float32) * 3,
+                       z=np.zeros((4, 30), np.float32), y=np.zeros((4, 30), np.float32))
+    kw = dict(sigma=1.0, prox_every=prox_every)
+    a = solve(*arrs, QPSettings.warm(ITERS, **kw), warm=warm)
+    b = solve(*arrs, QPSettings.warm(ITERS, loop="pallas", **kw), warm=warm)
+    cold = solve(*arrs, QPSettings.warm(ITERS, **kw))
+    scale = np.maximum(1.0, np.abs(np.asarray(a.x)).max(-1))
+    # the warm start's x matters here (else the check below says nothing) ...
+    assert (np.abs(np.asarray(cold.x) - np.asarray(a.x)).max(-1) / scale).max() > 1e-2
+    # ... and the kernel follows it
+    assert (np.abs(np.asarray(b.x) - np.asarray(a.x)).max(-1) / scale).max() < 1e-4
 
 
 def _controller_ms(n_qps):
@@ -252,8 +271,8 @@ def test_loop_kernel_lowers_to_triton(n, m, matvec, lower_triton):
     env calls the solver."""
     st = QPSettings.warm(50, loop="pallas", matvec=matvec)
 
-    def one(S, Bt, Li, qs, b, z, y, rv, ls, us, sig):
-        out = fused.loop_call(S[None], Bt[None], Li[None], qs[None], b[None], z[None], y[None], rv[None],
+    def one(S, Bt, Li, qs, xc, z, y, rv, ls, us, sig):
+        out = fused.loop_call(S[None], Bt[None], Li[None], qs[None], xc[None], z[None], y[None], rv[None],
                               ls[None], us[None], sig[None], st, interpret=False)
         return [o[0] for o in out]
 

@@ -753,6 +753,7 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("loop", "auto")
     kw.setdefault("pallas_warps", 2)
     kw.setdefault("matvec", "symmetric")
+    kw.setdefault("p_symmetric", True)      # build_qp's P is symmetric by construction (session 28)
     return QPSettings.warm(iters, **kw)
 
 

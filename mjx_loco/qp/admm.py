@@ -187,6 +187,12 @@ class QPSettings:
     # the controller's setting sets 2 (control.tsid.controller_qp_settings; session 10, bench.qp
     # loopk-* rows, 2.68M-3.36M QPs/s at 2 warps against 2.31M-2.57M at 16, H100).
     pallas_warps: int = 16
+    # True: P is used as given, not replaced by (P + Pᵀ)/2 (XLA backend). For callers whose P is
+    # symmetric by construction (up to rounding), as the controller's is: forming Pᵀ took two
+    # passes over P of the warm solve's ~100 kernels, 158 of its 3,895 µs at 16384 QPs on an H100
+    # (session 28, experiments/warm_gap.py trace). A non-symmetric P is then not an error but
+    # another QP (K's lower triangle is what the factorisation reads).
+    p_symmetric: bool = False
 
     @staticmethod
     def warm(iters: int = 25, **kw) -> "QPSettings":
@@ -246,6 +252,8 @@ class QPSettings:
         if self.loop == "pallas" and any(k < self.iters for k in self.rho_updates):
             bad(f"QPSettings.loop='{self.loop}' runs no ρ update; got rho_updates={self.rho_updates!r} within "
                 f"iters={self.iters} (use rho_updates=(), as QPSettings.warm does, or loop='auto')")
+        if not isinstance(self.p_symmetric, bool):
+            bad(f"QPSettings.p_symmetric={self.p_symmetric!r}; must be True or False")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
         if self.backend == "pallas":
@@ -602,10 +610,12 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
 
     rest = segs[1:]
     if segs and _use_loop_kernel(settings, dtype, bounds):
+        # The kernel also makes b = L⁻¹(q - σ x_c) at its start and x̃ at its end (session 28), so
+        # F.b, F.cvec and _x_from_w are not computed here: on an H100 they were ~5 XLA matvec
+        # kernels of the warm solve's setup and finish.
         from mjx_loco.qp import fused
-        z, y, y_prev, b = fused.loop_call(F.S, F.Bt, F.Linv, qs, F.b, z, y, rho_vec, ls, us, F.sig, settings)
-        F = F.replace(b=b)
-        rest = []
+        z, y, y_prev, xs = fused.loop_call(F.S, F.Bt, F.Linv, qs, xc, z, y, rho_vec, ls, us, F.sig, settings)
+        return xs, z, y, y_prev, rho, fbad
     elif segs:
         z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
     if len(rest) > 1 and len({k for _, k in rest}) == 1:
@@ -642,7 +652,8 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
               & ~jnp.any(jnp.isnan(u), -1))
     flags = flags | jnp.where(fin_in, 0, FLAG_NONFINITE_INPUT)
     P = jnp.where(jnp.isfinite(P), P, 0.0)
-    P = 0.5 * (P + jnp.swapaxes(P, -1, -2))
+    if not settings.p_symmetric:
+        P = 0.5 * (P + jnp.swapaxes(P, -1, -2))
     q = jnp.where(jnp.isfinite(q), q, 0.0)
     A = jnp.where(jnp.isfinite(A), A, 0.0)
     l = jnp.where(jnp.isnan(l), -big, l)
@@ -730,7 +741,10 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     # jaxlib's CPU LAPACK kernels (getrf, trsm, potrf) each wait on the shared intra-op pool;
     # two running concurrently on a 2-core host deadlock (seen with jaxlib 0.10.2). Make the
     # polishing LU depend on the triangular solve above so that they never run side by side.
-    xs, Ps, qs, As = jax.lax.optimization_barrier((xs, Ps, qs, As))
+    # Without polishing there is no LU, and the barrier would only force the scaled P to be
+    # written out for nothing.
+    if settings.polish_rounds:
+        xs, Ps, qs, As = jax.lax.optimization_barrier((xs, Ps, qs, As))
     zs_admm, ys_admm = z, y
     x, z, y, prim, dual, eps_p, eps_d, fin_out = finish(xs, z, y)
     ok_dummy = jnp.zeros(q.shape[:1], bool)

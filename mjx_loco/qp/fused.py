@@ -449,8 +449,8 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
 _REFRESH_ROWS = 8
 
 
-def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
-                 zo_ref, yo_ref, ypo_ref, bo_ref, *, n, m, big, iters, prox_every, alpha, sym):
+def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
+                 zo_ref, yo_ref, ypo_ref, xo_ref, *, n, m, big, iters, prox_every, alpha, sym):
     """The loop kernel: `iters` iterations from the XLA setup's S, L⁻¹Aᵀ, L⁻¹, with the proximal
     refreshes of _segments in a form that holds neither L⁻¹Aᵀ nor L⁻¹ in registers.
 
@@ -462,8 +462,11 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_re
     chunk's rows or yields them, so no register vector is sliced. It carries p = L⁻ᵀ b, not b:
       x_c = L⁻ᵀ (L⁻¹Aᵀ w - b) = Σ_k X_kᵀ (Bt_k w) - p,
       b_k = X_k (q - σ x_c),  p = Σ_k X_kᵀ b_k,  c = -Σ_k Bt_kᵀ b_k,
-    for row chunks X_k of X = L⁻¹ and Bt_k of Bt = L⁻¹Aᵀ. Each chunk of b is stored as it is made;
-    the output keeps the last refresh's b."""
+    for row chunks X_k of X = L⁻¹ and Bt_k of Bt = L⁻¹Aᵀ.
+
+    Since session 28 the first b comes from the initial proximal centre (xc_ref) here, and the
+    last x̃ (the same sum as x_c, from the final z, y) goes out in xo_ref: XLA computed both
+    before, as separate batched matvecs (about 5 kernels of the warm solve on an H100)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
@@ -491,40 +494,38 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, b_ref, z_ref, y_ref, rv_ref, l_re
         sub = ref.at[pl.ds(k * C, C)]
         return plt.load(sub, mask=rows(sub.shape, n, k * C), other=0.0)
 
-    def put_b(k, bk):
-        sub = bo_ref.at[pl.ds(k * C, C)]
-        plt.store(sub, bk, mask=rows(sub.shape, n, k * C))
-
-    def with_b(bchunk):
-        """(p, c) from b, chunk by chunk: p = Σ X_kᵀ b_k, c = -Σ Bt_kᵀ b_k; b_k stored."""
+    def with_b(r):
+        """(p, c) from b = L⁻¹ r, chunk by chunk: b_k = X_k r, p = Σ X_kᵀ b_k, c = -Σ Bt_kᵀ b_k."""
         def body(k, acc):
             p, c = acc
-            bk = bchunk(k)
-            put_b(k, bk)
+            bk = mv(chunk(X_ref, k), r)
             return p + mtv(chunk(X_ref, k), bk), c - mtv(chunk(Bt_ref, k), bk)
         return jax.lax.fori_loop(0, n_chunks, body, (zeros_N, zeros_M))
 
+    def x_of(z, y, p):                   # x̃ = L⁻ᵀ (L⁻¹Aᵀ w - b), w = ρ∘z - y
+        w = rho_vec * z - y
+        return jax.lax.fori_loop(0, n_chunks, lambda k, a: a + mtv(chunk(X_ref, k), mv(chunk(Bt_ref, k), w)),
+                                 zeros_N) - p
+
     def refresh(carry):
         z, y, yp, p, _ = carry
-        w = rho_vec * z - y
-        xc = jax.lax.fori_loop(0, n_chunks, lambda k, a: a + mtv(chunk(X_ref, k), mv(chunk(Bt_ref, k), w)),
-                               zeros_N) - p
-        r = qs - sig * xc
-        p, c = with_b(lambda k: mv(chunk(X_ref, k), r))
+        p, c = with_b(qs - sig * x_of(z, y, p))
         return z, y, yp, p, c
 
-    p, c = with_b(lambda k: chunk(b_ref, k))
-    z, y, y_prev, _, _ = _schedule(_runner(S, rho_vec, ls, us, alpha, sym), refresh, (z, y, y, p, c),
+    p, c = with_b(qs - sig * ld(xc_ref, n))
+    z, y, y_prev, p, _ = _schedule(_runner(S, rho_vec, ls, us, alpha, sym), refresh, (z, y, y, p, c),
                                    iters, prox_every)
     for ref, v in ((zo_ref, z), (yo_ref, y), (ypo_ref, y_prev)):
         plt.store(ref, v, mask=rows(ref.shape, m))
+    plt.store(xo_ref, x_of(z, y, p), mask=rows(xo_ref.shape, n))
 
 
-def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpret=None):
+def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret=None):
     """`settings.iters` ADMM iterations (with the proximal refresh every `prox_every`, no ρ
     updates) on flat float32 batches of admm._factor's products: S (B,m,m), Bt = L⁻¹Aᵀ (B,n,m),
-    Linv (B,n,n), the scaled q (B,n), b (B,n), the scaled iterate z, y (B,m), rho_vec, ls, us
-    (B,m), σ (B,). Returns (z, y, y_prev, b), as admm._solve_flat's loop leaves them.
+    Linv (B,n,n), the scaled q (B,n), the initial proximal centre x_c (B,n), the scaled iterate
+    z, y (B,m), rho_vec, ls, us (B,m), σ (B,). Returns (z, y, y_prev, x̃) as admm._solve_flat's
+    loop and its x̃ = K⁻¹(Aᵀ(ρ∘z - y) - q_eff) leave them (x̃ scaled, like z and y).
     `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere.
 
     Padding (session 22): the wrapper pads only the matrices' columns, to the tiles' power-of-2
@@ -538,7 +539,8 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
       2-wide loads and a layout whose loop body had 112 shuffles per pair of iterations, against
       72 before. This form has 56 shuffles, 350 instructions against 409, and 207 registers
       against 254 (ptxas for sm_90 via experiments/triton_offline.py; BENCHMARKS.md, session 22).
-    These are static counts. The kernel has not been timed in this form on a GPU."""
+    On an H100 (session 27) this form ran the loop stage in 82-92 ns per QP against 105-107 for
+    64 × 64 operands (setup_breakdown, blocked call by call)."""
     from jax.experimental import pallas as pl
 
     Bn, n = qs.shape
@@ -550,7 +552,7 @@ def loop_call(S, Bt, Linv, qs, b, z, y, rho_vec, ls, us, sig, settings, interpre
     # padded rows (masked in the kernel): free (±big), ρ = 1, S = 0 there, so their z and y
     # stay 0; padded columns: 0
     args = ((_pad(S, (m, M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
-            + tuple(a.astype(f32) for a in (qs, b, z, y, rho_vec, ls, us))
+            + tuple(a.astype(f32) for a in (qs, xc, z, y, rho_vec, ls, us))
             + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)),))
     interpret, vec, mat, kw = _program_specs(settings, interpret)
     kernel = functools.partial(_loop_kernel, n=n, m=m, big=big, iters=int(settings.iters),
