@@ -339,7 +339,8 @@ def _limit(v):
 def _ruiz(P, q, A, iters, start=None):
     """Modified Ruiz equilibration of KKT = [[P, A^T], [A, 0]] plus cost scaling (OSQP scale_data).
 
-    Returns scaled (P, q, A) and D (B, n), E (B, m), c (B,) with
+    P must be symmetric (its row norms stand in for its column norms). Returns scaled (P, q, A)
+    and D (B, n), E (B, m), c (B,) with
     P̄ = c·D P D, q̄ = c·D q, Ā = E A D. `start` = (D0, E0, c0): begin from that scaling
     (applied first; non-finite or non-positive entries count as 1) instead of the identity.
 
@@ -371,8 +372,12 @@ def _ruiz(P, q, A, iters, start=None):
     absP, absA = jnp.abs(P), jnp.abs(A)
 
     def norms(D, E):
-        # ∞-norms of the columns of D|P|D (c left out) and E|A|D, and of the rows of E|A|D
-        pc = D * jnp.max(absP * D[:, :, None], axis=-2)
+        # ∞-norms of the columns of D|P|D (c left out) and E|A|D, and of the rows of E|A|D.
+        # P is symmetric here (_solve_flat symmetrises it, or QPSettings.p_symmetric says it is),
+        # so its column norms are its row norms: a reduction over the minor axis, which XLA runs
+        # ~2x faster on the GPU than one over columns (H100, session 28: 147 against ~75 µs per
+        # pass over 16384 38 × 38 matrices, experiments/warm_gap.py).
+        pc = D * jnp.max(absP * D[:, None, :], axis=-1)
         ac = D * jnp.max(absA * E[:, :, None], axis=-2)
         ar = E * jnp.max(absA * D[:, None, :], axis=-1)
         return pc, ac, ar
