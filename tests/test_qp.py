@@ -391,6 +391,13 @@ def test_tri_inv_blocked_is_the_inverse():
         e_chol, e_lib = np.abs(X_chol - X_ref).max() / scale, np.abs(X_lib - X_ref).max() / scale
         assert np.allclose(np.triu(X_chol, 1), 0.0)
         assert e_chol <= 10 * max(e_lib, 1e-6), (k, e_chol, e_lib)
+        # shift=s factors K + diag(s) (how _factor adds σ, session 28): the same as shifting K
+        # first, also with a shift that changes the factor a lot
+        s_ = jnp.full(Kf.shape[:-2], 0.5 * float(np.abs(K).max()), jnp.float32)
+        X_sh = np.asarray(chol_inv_blocked(Kf, shift=s_), np.float64)
+        X_k = np.asarray(chol_inv_blocked(Kf + s_[:, None, None] * jnp.eye(k)), np.float64)
+        assert np.abs(X_sh - X_k).max() <= 1e-5 * np.abs(X_k).max(), k
+        assert np.abs(X_sh - X_chol).max() > 0.1 * np.abs(X_chol).max(), k
     # not positive definite: non-finite (the solver's failure flag), never a silent wrong factor
     Kbad = jnp.asarray(np.diag([1.0, 2.0, -1.0] + [1.0] * 9)[None], jnp.float32)
     assert not np.isfinite(np.asarray(chol_inv_blocked(Kbad))).all()

@@ -189,9 +189,10 @@ class QPSettings:
     pallas_warps: int = 16
     # True: P is used as given, not replaced by (P + Pᵀ)/2 (XLA backend). For callers whose P is
     # symmetric by construction (up to rounding), as the controller's is: forming Pᵀ took two
-    # passes over P of the warm solve's ~100 kernels, 158 of its 3,895 µs at 16384 QPs on an H100
-    # (session 28, experiments/warm_gap.py trace). A non-symmetric P is then not an error but
-    # another QP (K's lower triangle is what the factorisation reads).
+    # transposing passes over P, 158 of the warm solve's 3,895 µs of kernels at 16384 QPs on an
+    # H100 (session 28, experiments/warm_gap.py trace; the saving shows only since _ruiz reads P's
+    # norms along rows, BENCHMARKS.md). A non-symmetric P is then not an error but another QP
+    # (K's lower triangle is what the factorisation reads).
     p_symmetric: bool = False
 
     @staticmethod
@@ -456,7 +457,7 @@ def _leaf_chol(K):
                       for i in range(k)], axis=-2)
 
 
-def chol_inv_blocked(K, leaf: int = 8):
+def chol_inv_blocked(K, leaf: int = 8, shift=None):
     """L⁻¹ for L = chol(K), K (B, k, k) SPD, without forming L by a library Cholesky: the
     right-looking blocked Cholesky of LAPACK's potrf, [[K11, ·], [K21, K22]] →
     L11 = chol(K11), L21 = K21 L11⁻ᵀ, L22 = chol(K22 − L21 L21ᵀ), run together with
@@ -464,33 +465,40 @@ def chol_inv_blocked(K, leaf: int = 8):
     L11): L21 = K21 X11ᵀ. Leaves of at most `leaf` rows: unrolled Cholesky, then unrolled forward
     substitution. Everything above the leaves is batched matmuls at HIGHEST precision. Same
     algebra as jnp.linalg.cholesky + tri_inv_blocked (QPSettings.triangular="blocked_chol"); a
-    non-SPD K gives non-finite entries (the caller's check)."""
+    non-SPD K gives non-finite entries (the caller's check).
+
+    shift (B,): factor K + diag(shift) instead. It is added where the recursion reaches the
+    diagonal, in the leaves, so K + σI is never written out as a whole matrix (one pass over K
+    of the warm solve saved; _factor's conditioning guard)."""
     k = K.shape[-1]
     if k <= leaf:
+        if shift is not None:
+            K = K + shift[..., None, None] * jnp.eye(k, dtype=K.dtype)
         return tri_inv_blocked(_leaf_chol(K), leaf)
     h = k // 2
-    X11 = chol_inv_blocked(K[..., :h, :h], leaf)
+    X11 = chol_inv_blocked(K[..., :h, :h], leaf, shift)
     L21 = jnp.einsum("...ij,...kj->...ik", K[..., h:, :h], X11, precision=HIGHEST)
+    # (K22 + σI) - L21 L21ᵀ = Sch + σI: the shift goes down with the Schur complement
     Sch = K[..., h:, h:] - jnp.einsum("...ij,...kj->...ik", L21, L21, precision=HIGHEST)
-    X22 = chol_inv_blocked(Sch, leaf)
+    X22 = chol_inv_blocked(Sch, leaf, shift)
     X21 = -jnp.einsum("...ij,...jk,...kl->...il", X22, L21, X11, precision=HIGHEST)
     top = jnp.concatenate([X11, jnp.zeros(K.shape[:-2] + (h, k - h), K.dtype)], axis=-1)
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
 
 def _k_matrix(P, A, rho_vec, sigma, max_cond):
-    """K = P + σI + Aᵀdiag(ρ)A with σ raised per QP to cap cond(K) (see _factor), σ (B,), and
-    dK (B,n): √diag(K) (regularised), whose diagonal stands in for L where the factor fails."""
+    """K0 = P + Aᵀdiag(ρ)A and σ (B,), raised per QP to cap cond(K0 + σI) (see _factor), and
+    dK (B,n): √diag(K) (regularised), whose diagonal stands in for L where the factor fails.
+    K = K0 + σI is left to the caller (chol_inv_blocked adds σ in its leaves)."""
     K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
     kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=-1), axis=-1)
     sig = jnp.maximum(sigma, kmax / max_cond)
     sig = jnp.where(jnp.isfinite(sig), sig, sigma)
-    K = K0 + sig[:, None, None] * jnp.eye(P.shape[-1], dtype=P.dtype)
     # Replace a failed factor by the Cholesky factor of diag(K) (regularised): keeps the
     # iteration finite; the QP is flagged.
-    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K, axis1=-2, axis2=-1)), sig[:, None]))
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diagonal(K0, axis1=-2, axis2=-1) + sig[:, None]), sig[:, None]))
     dK = jnp.where(jnp.isfinite(dK), dK, 1.0)
-    return K, sig, dK
+    return K0, sig, dK
 
 
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
@@ -508,7 +516,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     """
     n = q.shape[-1]
     eye = jnp.eye(n, dtype=q.dtype)
-    K, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond)
+    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond)
     m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
@@ -517,11 +525,11 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     # vectors, and each trsm costs ~1 s of CPU compile time).
     if triangular == "blocked_chol":
         # L⁻¹ straight from K by XLA's blocked recursion (chol_inv_blocked): no library Cholesky, no L
-        Linv = chol_inv_blocked(K)
+        Linv = chol_inv_blocked(K0, shift=sig)
         bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
         Linv = jnp.where(bad[:, None, None], eye / dK[:, None, :], Linv)
     else:
-        L = jnp.linalg.cholesky(K)
+        L = jnp.linalg.cholesky(K0 + sig[:, None, None] * eye)
         bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1))
         L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
     if triangular in ("blocked", "blocked_chol"):
