@@ -554,3 +554,24 @@ def test_setup_breakdown_probe_runs(tmp_path):
     assert acc["chol_blocked_LinvKLinvT_minus_I"] <= 10 * max(acc["trsm_LinvKLinvT_minus_I"], 1e-6)
     assert acc["max_abs_diff_LinvAt_chol_blocked"] <= 1e-4 * max(1.0, acc["max_abs_LinvAt"])
     assert acc["max_abs_diff_LinvAt"] <= 1e-4 * max(1.0, acc["max_abs_LinvAt"])
+
+
+def test_warm_gap_probe_runs(tmp_path):
+    """experiments/warm_gap.py (session 28's GPU probe: the warm solve four ways, a profiler trace
+    read back per kernel, the optimised HLO) runs end to end on a tiny batch. On the CPU the trace
+    holds no GPU kernels, so only its shape is checked; the four timings and the HLO are real."""
+    import json
+    from experiments import warm_gap
+
+    out, hlo = tmp_path / "w.json", tmp_path / "hlo"
+    warm_gap.main(["--batch", "8", "--n", "10", "--m", "12", "--reps", "1", "--loops", "xla", "--hlo", str(hlo),
+                   "--out", str(out)])
+    row = json.loads(out.read_text())["rows"]["xla"]
+    for k in ("bench", "jit_full", "jit_x"):
+        assert row[k]["median_s"] > 0 and row[k]["ns_per_qp"] > 0
+    assert row["bench_pipelined"]["s_per_call"] > 0
+    for k in ("trace_jit_full", "trace_jit_x"):
+        assert row[k]["calls"] == 3 and row[k]["wall_s_per_call"] > 0 and "top_kernels" in row[k]
+    assert "ENTRY" in (hlo / "jit_full_xla.hlo.txt").read_text()
+    with pytest.raises(SystemExit, match="--loops: 'gpu' is not one of xla, pallas, auto"):
+        warm_gap.main(["--loops", "gpu"])

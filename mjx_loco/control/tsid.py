@@ -730,6 +730,12 @@ def controller_qp_settings(iters: int = 50, **kw):
     to 76 ms per policy step (session 8, both-feet QP).
     - `loop="auto"` (session 9): on a GPU the 50 iterations run as one Pallas kernel per QP
       (QPSettings.loop, qp/fused.py loop_call), 174.7 against 340 ns per QP on an H100.
+    - `p_symmetric=True` (session 28): build_qp's P is symmetric by construction, so the solve
+      skips (P + Pᵀ)/2. With session 28's other cuts to the warm path (b and x̃ inside the loop
+      kernel, P's Ruiz norms along rows, σ added in chol_inv_blocked's leaves) the solve's kernels
+      went from 3.90 to 3.56 ms per 16384 QPs on an H100, and bench.qp's controller row from 4.02M
+      to 4.29M QPs/s streamed (BENCHMARKS.md, "Where the controller's warm solve spends its device
+      time").
     With TSIDConfig.single_stance (the env's default since session 9), on an H100 at 4096 envs:
     open chain 0.637 of bare physics with XLA's loop and the blocked inverse, 0.669-0.671 with the
     loop kernel and blocked_chol; closed chain 0.719 with them; 1024 flat closed-chain envs walk

@@ -624,8 +624,9 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
     rest = segs[1:]
     if segs and _use_loop_kernel(settings, dtype, bounds):
         # The kernel also makes b = L⁻¹(q - σ x_c) at its start and x̃ at its end (session 28), so
-        # F.b, F.cvec and _x_from_w are not computed here: on an H100 they were ~5 XLA matvec
-        # kernels of the warm solve's setup and finish.
+        # F.b, F.cvec and _x_from_w are not computed here: in the warm solve's optimised HLO on an
+        # H100 that removed the matvec fusions of b (fused with the factor's fallback select) and
+        # of x̃'s two products, 7 matvec fusions down to 4 (BENCHMARKS.md, session 28).
         from mjx_loco.qp import fused
         z, y, y_prev, xs = fused.loop_call(F.S, F.Bt, F.Linv, qs, xc, z, y, rho_vec, ls, us, F.sig, settings)
         return xs, z, y, y_prev, rho, fbad

@@ -466,7 +466,7 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
 
     Since session 28 the first b comes from the initial proximal centre (xc_ref) here, and the
     last x̃ (the same sum as x_c, from the final z, y) goes out in xo_ref: XLA computed both
-    before, as separate batched matvecs (about 5 kernels of the warm solve on an H100)."""
+    before, as separate batched matvecs (3 of the warm solve's 7 matvec fusions on an H100)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
