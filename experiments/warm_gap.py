@@ -107,6 +107,9 @@ def main(argv=None):
     ap.add_argument("--m", type=int, default=42)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--loops", default="pallas,xla", help="comma-separated QPSettings.loop values")
+    ap.add_argument("--ways", default="bench,jit_full,jit_x,stream",
+                    help="comma-separated: which timings (stream is bench's calls back to back); fewer ways, "
+                         "fewer compiles, for A/B calls")
     ap.add_argument("--no-trace", action="store_true")
     ap.add_argument("--hlo", default=None, help="folder: write the optimised HLO of each loop's jit_full "
                                                 "program there (its fusion names are the trace's kernel names)")
@@ -115,6 +118,12 @@ def main(argv=None):
     for k in ("batch", "n", "m", "reps"):
         if getattr(a, k) < 1:
             raise SystemExit(f"--{k} {getattr(a, k)} must be >= 1")
+    ways = [w.strip() for w in a.ways.split(",") if w.strip()]
+    for w in ways:
+        if w not in ("bench", "jit_full", "jit_x", "stream"):
+            raise SystemExit(f"--ways: {w!r} is not one of bench, jit_full, jit_x, stream")
+    if not a.no_trace and not {"jit_full", "jit_x"} <= set(ways):
+        raise SystemExit("--ways: the trace needs jit_full and jit_x (or pass --no-trace)")
     loops = [s.strip() for s in a.loops.split(",") if s.strip()]
     for lp in loops:
         if lp not in admm.LOOPS:
@@ -141,15 +150,18 @@ def main(argv=None):
         fns = {"bench": bench_fn, "jit_full": jax.jit(bench_fn), "jit_x": jax.jit(lambda *w: bench_fn(*w).x)}
         row = {}
         for name, fn in fns.items():
+            if name not in ways:
+                continue
             _, first, med, ts = _time_solve(fn, wargs, a.reps)
             row[name] = {"median_s": med, "times_s": ts, "ns_per_qp": med / B * 1e9, "first_call_s": first}
             print(f"loop={lp:6s} {name:16s} {med * 1e3:8.3f} ms  {med / B * 1e9:7.1f} ns/QP", flush=True)
-        t = _time_stream(bench_fn, wargs, a.reps)
-        row["bench_pipelined"] = {"s_per_call": t, "ns_per_qp": t / B * 1e9}
-        print(f"loop={lp:6s} {'bench_pipelined':16s} {t * 1e3:8.3f} ms  {t / B * 1e9:7.1f} ns/QP", flush=True)
+        if "stream" in ways:
+            t = _time_stream(bench_fn, wargs, a.reps)
+            row["bench_pipelined"] = {"s_per_call": t, "ns_per_qp": t / B * 1e9}
+            print(f"loop={lp:6s} {'bench_pipelined':16s} {t * 1e3:8.3f} ms  {t / B * 1e9:7.1f} ns/QP", flush=True)
         out["rows"][lp] = row
         save()
-        if a.hlo:
+        if a.hlo and "jit_full" in ways:
             os.makedirs(a.hlo, exist_ok=True)
             with open(os.path.join(a.hlo, f"jit_full_{lp}.hlo.txt"), "w") as f:
                 f.write(fns["jit_full"].lower(*wargs).compile().as_text())

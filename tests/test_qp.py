@@ -575,3 +575,5 @@ def test_warm_gap_probe_runs(tmp_path):
     assert "ENTRY" in (hlo / "jit_full_xla.hlo.txt").read_text()
     with pytest.raises(SystemExit, match="--loops: 'gpu' is not one of xla, pallas, auto"):
         warm_gap.main(["--loops", "gpu"])
+    with pytest.raises(SystemExit, match="--ways: the trace needs jit_full and jit_x"):
+        warm_gap.main(["--ways", "stream"])

@@ -467,6 +467,10 @@ def chol_inv_blocked(K, leaf: int = 8, shift=None):
     algebra as jnp.linalg.cholesky + tri_inv_blocked (QPSettings.triangular="blocked_chol"); a
     non-SPD K gives non-finite entries (the caller's check).
 
+    leaf: 8 splits the controller's n = 38 into leaves of 4-5 rows. 10 (leaves of 9-10, one level
+    of batched gemms fewer) ran the warm solve 1-3 % slower on an H200 (session 28,
+    docs/bench/h200-s28/call8_*).
+
     shift (B,): factor K + diag(shift) instead. It is added where the recursion reaches the
     diagonal, in the leaves, so K + σI is never written out as a whole matrix (one pass over K
     of the warm solve saved; _factor's conditioning guard)."""
