@@ -50,7 +50,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from mjx_loco.bench.qp import _time_solve
+from mjx_loco.bench.qp import _time_solve, _time_stream
 from mjx_loco.qp import admm
 from mjx_loco.qp.admm import chol_inv_blocked, tri_inv_blocked
 
@@ -95,9 +95,12 @@ def random_qps(B, n, m, seed=0):
 
 
 def timed(fn, *args, reps=5):
-    """(median s, first-call s) of fn(*args), as bench.qp times its solves."""
+    """(median s, first-call s, streamed s) of fn(*args), as bench.qp times its solves. The
+    blocked median includes the host's dispatch of each call; the streamed time (calls back to
+    back, blocked once) leaves it out. On an H100 in session 28 the loop stage read 82-92 ns per
+    QP blocked (session 27), while its kernel took 40-42 ns in a profiler trace."""
     _, first, med, _ = _time_solve(fn, args, reps)
-    return med, first
+    return med, first, _time_stream(fn, args, reps)
 
 
 def main(argv=None):
@@ -194,12 +197,13 @@ def main(argv=None):
         if only and not any((name == k[:-1]) if k.endswith("$") else k in name for k in only):
             continue
         try:
-            med, first = timed(fn, *args, reps=a.reps)
+            med, first, stream = timed(fn, *args, reps=a.reps)
         except Exception as e:   # a kernel that fails to compile on this card: report it, time the rest
             rows[name] = {"failed": f"{type(e).__name__}: {str(e)[:300]}"}
             print(f"{name:30s} FAILED {rows[name]['failed']}", flush=True)
             continue
-        rows[name] = {"ms": med * 1e3, "ns_per_qp": med / B * 1e9, "first_call_s": first}
+        rows[name] = {"ms": med * 1e3, "ns_per_qp": med / B * 1e9, "first_call_s": first,
+                      "ms_stream": stream * 1e3, "ns_per_qp_stream": stream / B * 1e9}
         # the controller's setting: x against the XLA-factor + loop-kernel row (timed before it)
         lp = name[len(f"controller_setting_{a.iters}_"):]
         if name.startswith(f"controller_setting_{a.iters}_") and lp != ctrl_base and lp in ctrl_fns \
@@ -208,7 +212,8 @@ def main(argv=None):
             rows[name]["max_rel_diff_x_vs_" + ctrl_base] = float(jnp.max(
                 jnp.max(jnp.abs(x1 - x0), -1) / jnp.maximum(1.0, jnp.max(jnp.abs(x0), -1))))
             rows[name]["nonfinite_x"] = int(jnp.sum(~jnp.all(jnp.isfinite(x1), -1)))
-        print(f"{name:30s} {med * 1e3:9.3f} ms  {med / B * 1e9:8.1f} ns/QP  (first call {first:.2f} s)", flush=True)
+        print(f"{name:30s} {med * 1e3:9.3f} ms  {med / B * 1e9:8.1f} ns/QP, streamed {stream / B * 1e9:8.1f} ns/QP  "
+              f"(first call {first:.2f} s)", flush=True)
         if a.out:   # partial results survive a timeout
             with open(a.out + ".partial", "w") as f:
                 json.dump({"device": jax.devices()[0].device_kind, "batch": B, "n": n, "m": m, "rows": rows}, f)

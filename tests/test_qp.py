@@ -549,6 +549,7 @@ def test_setup_breakdown_probe_runs(tmp_path):
     res = json.loads(out.read_text())
     assert {"ruiz_10", "ruiz_10_rewriting_loop", "trsm_[At,I]", "whole_warm_2_blocked",
             "alt_chol_inv_blocked_and_LinvAt_from_K", "controller_setting_2_loop_xla_blocked_chol"} <= set(res["rows"])
+    assert all(r["ns_per_qp_stream"] > 0 for r in res["rows"].values())
     acc = res["accuracy"]
     assert acc["trsm_LinvL_minus_I"] < 1e-4 and acc["blocked_LinvL_minus_I"] < 1e-4
     assert acc["chol_blocked_LinvKLinvT_minus_I"] <= 10 * max(acc["trsm_LinvKLinvT_minus_I"], 1e-6)
