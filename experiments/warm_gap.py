@@ -44,10 +44,16 @@ from mjx_loco.bench.qp import _time_solve, _time_stream  # noqa: E402
 from mjx_loco.qp import QPWarmStart, admm, solve  # noqa: E402
 
 
-def controller_settings(loop: str):
-    """The controller's per-ms settings (control.tsid.controller_qp_settings) with `loop`."""
+def controller_settings(loop: str, passes: str | None = None):
+    """The controller's per-ms settings (control.tsid.controller_qp_settings) with `loop` and, if
+    given, `passes` = "S:R" (QPSettings.scale S, QPSettings.residuals R) or "S" (both S)."""
     from mjx_loco.control.tsid import controller_qp_settings
-    return dataclasses.replace(controller_qp_settings(), loop=loop)
+    s = controller_qp_settings()
+    kw = {}
+    if passes is not None:
+        sc, _, rs = passes.partition(":")
+        kw = dict(scale=sc, residuals=rs or sc)
+    return dataclasses.replace(s, loop=loop, **kw).validate()
 
 
 def trace_summary(fn, args, calls, top=25):
@@ -110,6 +116,12 @@ def main(argv=None):
     ap.add_argument("--ways", default="bench,jit_full,jit_x,stream",
                     help="comma-separated: which timings (stream is bench's calls back to back); fewer ways, "
                          "fewer compiles, for A/B calls")
+    ap.add_argument("--passes", default=None,
+                    help="comma-separated S:R pairs, QPSettings.scale S and .residuals R (or S alone for both; "
+                         "default: the controller's); rows are then named loop/S:R")
+    ap.add_argument("--alternate", type=int, default=0,
+                    help="then K rounds of streamed timings that take the rows in turn (one compile per "
+                         "row: an A/B inside one process)")
     ap.add_argument("--no-trace", action="store_true")
     ap.add_argument("--hlo", default=None, help="folder: write the optimised HLO of each loop's jit_full "
                                                 "program there (its fusion names are the trace's kernel names)")
@@ -128,6 +140,14 @@ def main(argv=None):
     for lp in loops:
         if lp not in admm.LOOPS:
             raise SystemExit(f"--loops: {lp!r} is not one of {', '.join(admm.LOOPS)}")
+    passes = None if a.passes is None else [s.strip() for s in a.passes.split(",") if s.strip()]
+    for ps in passes or []:
+        for v in ps.split(":"):
+            if v not in admm.SCALES or ps.count(":") > 1:
+                raise SystemExit(f"--passes: {ps!r} is not S or S:R with S, R in {', '.join(admm.SCALES)}")
+    if a.alternate < 0:
+        raise SystemExit(f"--alternate {a.alternate} must be >= 0")
+    configs = [(lp, ps) for lp in loops for ps in (passes or [None])]
     B = a.batch
     P, q, A, lo, hi = random_qps(B, a.n, a.m)
     prev = jax.block_until_ready(solve(P, q, A, lo, hi, admm.QPSettings.warm(50)))
@@ -141,8 +161,10 @@ def main(argv=None):
             with open(a.out, "w") as f:
                 json.dump(out, f, indent=1)
 
-    for lp in loops:
-        s = controller_settings(lp)
+    streams = {}
+    for lp, ps in configs:
+        s = controller_settings(lp, ps)
+        key = lp if ps is None else f"{lp}/{s.scale}:{s.residuals}"
 
         def bench_fn(P, q, A, l, u, wx, wz, wy, wrho, wd, we, wc, s=s):   # bench.qp's warm_with
             return solve(P, q, A, l, u, s, warm=QPWarmStart(x=wx, z=wz, y=wy, rho=wrho, scale_d=wd,
@@ -154,31 +176,42 @@ def main(argv=None):
                 continue
             _, first, med, ts = _time_solve(fn, wargs, a.reps)
             row[name] = {"median_s": med, "times_s": ts, "ns_per_qp": med / B * 1e9, "first_call_s": first}
-            print(f"loop={lp:6s} {name:16s} {med * 1e3:8.3f} ms  {med / B * 1e9:7.1f} ns/QP", flush=True)
+            print(f"{key:12s} {name:16s} {med * 1e3:8.3f} ms  {med / B * 1e9:7.1f} ns/QP", flush=True)
         if "stream" in ways:
             t = _time_stream(bench_fn, wargs, a.reps)
             row["bench_pipelined"] = {"s_per_call": t, "ns_per_qp": t / B * 1e9}
-            print(f"loop={lp:6s} {'bench_pipelined':16s} {t * 1e3:8.3f} ms  {t / B * 1e9:7.1f} ns/QP", flush=True)
-        out["rows"][lp] = row
+            print(f"{key:12s} {'bench_pipelined':16s} {t * 1e3:8.3f} ms  {t / B * 1e9:7.1f} ns/QP", flush=True)
+        streams[key] = bench_fn
+        out["rows"][key] = row
         save()
         if a.hlo and "jit_full" in ways:
             os.makedirs(a.hlo, exist_ok=True)
-            with open(os.path.join(a.hlo, f"jit_full_{lp}.hlo.txt"), "w") as f:
+            with open(os.path.join(a.hlo, f"jit_full_{key.replace('/', '_').replace(':', '_')}.hlo.txt"), "w") as f:
                 f.write(fns["jit_full"].lower(*wargs).compile().as_text())
         if not a.no_trace:
             for name in ("jit_full", "jit_x"):
                 tr = trace_summary(fns[name], wargs, 3)
                 row[f"trace_{name}"] = tr
                 if "error" in tr:
-                    print(f"loop={lp} trace {name}: {tr['error']}", flush=True)
+                    print(f"{key} trace {name}: {tr['error']}", flush=True)
                 else:
-                    print(f"loop={lp:6s} trace {name:10s} wall {tr['wall_s_per_call'] * 1e3:.3f} ms, kernels "
+                    print(f"{key:12s} trace {name:10s} wall {tr['wall_s_per_call'] * 1e3:.3f} ms, kernels "
                           f"{tr['kernel_s_per_call'] * 1e3:.3f} ms in {tr['kernels_per_call']:.0f} launches, span "
                           f"{(tr['device_span_s_per_call'] or 0) * 1e3:.3f} ms", flush=True)
                     for k in tr["top_kernels"][:12]:
                         print(f"    {k['s_per_call'] * 1e6:8.1f} us  x{k['count_per_call']:.0f}  {k['name'][:90]}",
                               flush=True)
                 save()
+    if a.alternate:
+        # A/B: the rows' streamed timings in turn, so a drift of the card's clock or of the host
+        # lands on every row alike (the compiled programs are cached from the timings above)
+        alt = out["alternate"] = {k: [] for k in streams}
+        for r in range(a.alternate):
+            for k, fn in streams.items():
+                t = _time_stream(fn, wargs, a.reps)
+                alt[k].append(t)
+                print(f"alternate {r}: {k:12s} {t * 1e3:8.3f} ms", flush=True)
+            save()
     save()
     if a.out:
         print("wrote", a.out)

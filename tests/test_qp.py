@@ -495,6 +495,11 @@ def test_bench_loop_rows_time_the_other_matvec_form():
         assert all(r.loop == "pallas" for r in rows.values())
         assert len({dataclasses.astuple(r) for r in rows.values()}) == len(rows)
     assert set(bench._loop_settings(QPSettings.warm(50), [], False)) == {"loopk"}
+    # the controller's scale and residual kernels get a row with XLA's passes next to it
+    rows = bench._loop_settings(QPSettings.warm(50), [], False, dict(scale="auto", residuals="auto"))
+    assert set(rows) == {"loopk", "loopk-xlapasses"}
+    assert rows["loopk"].scale == rows["loopk"].residuals == "auto"
+    assert rows["loopk-xlapasses"].scale == rows["loopk-xlapasses"].residuals == "xla"
 
 def _hills_fall_qp():
     from pathlib import Path
@@ -578,3 +583,11 @@ def test_warm_gap_probe_runs(tmp_path):
         warm_gap.main(["--loops", "gpu"])
     with pytest.raises(SystemExit, match="--ways: the trace needs jit_full and jit_x"):
         warm_gap.main(["--ways", "stream"])
+    # session 29's A/B form: rows per QPSettings.scale:residuals pair, then streamed rounds in turn
+    warm_gap.main(["--batch", "4", "--n", "10", "--m", "12", "--reps", "1", "--loops", "xla", "--passes",
+                   "xla,pallas:xla", "--ways", "stream", "--no-trace", "--alternate", "2", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert set(res["rows"]) == set(res["alternate"]) == {"xla/xla:xla", "xla/pallas:xla"}
+    assert all(len(v) == 2 and min(v) > 0 for v in res["alternate"].values())
+    with pytest.raises(SystemExit, match="--passes: 'gpu' is not S or S:R"):
+        warm_gap.main(["--passes", "gpu"])

@@ -296,3 +296,175 @@ def test_loop_kernel_operands_padded_in_columns_only():
     assert shapes[:3] == [(B, m, 64), (B, n, 64), (B, n, 64)]
     assert shapes[3:10] == [(B, n), (B, n), (B, m), (B, m), (B, m), (B, m), (B, m)]
     assert [tuple(v.aval.shape) for v in eqn.outvars] == [(B, m), (B, m), (B, m), (B, n)]
+
+
+# --- QPSettings.scale="pallas": the sanitising and the equilibration as one kernel per QP ------
+
+def _scale_inputs(rng, B, n, m):
+    """Badly scaled P (cond up to 1e6 across the batch), A with rows spread over e^±2, a start
+    scaling with a NaN and a negative entry (both count as 1, as in admm._ruiz)."""
+    M = rng.normal(size=(B, n, n))
+    P = (M @ np.swapaxes(M, 1, 2)) * np.logspace(-3, 3, B)[:, None, None]
+    A = rng.normal(size=(B, m, n)) * np.exp(2 * rng.normal(size=(B, m, 1)))
+    q = rng.normal(size=(B, n)) * 10
+    D0, E0 = np.exp(0.3 * rng.normal(size=(B, n))), np.exp(0.3 * rng.normal(size=(B, m)))
+    c0 = np.exp(rng.normal(size=B))
+    D0[0, 3], E0[1, 2] = np.nan, -1.0
+    return _f32((P, q, A)), _f32((D0, E0, c0))
+
+
+@pytest.mark.parametrize("iters,start", [(0, True), (1, True), (10, False), (3, True)])
+def test_scale_kernel_matches_ruiz(iters, start):
+    """scale_call gives admm._ruiz's scaled P, q, A and D, E, c on the sanitised data, to float32
+    rounding (the same operations in another order). n 38 / m 42 (the controller's) is not a
+    power of 2, so a leak from the tile's padding into a norm, or a mean over the padded n,
+    moves D or c by far more than 1e-5."""
+    from mjx_loco.qp import admm
+    (P, q, A), st = _scale_inputs(np.random.default_rng(iters), 5, 38, 42)
+    st = st if start else None
+    ref = admm._ruiz(P, q, A, iters, start=st)
+    out = fused.scale_call(P, q, A, st, iters, p_symmetric=True)
+    for name, a, b in zip(("P", "q", "A", "D", "E", "c"), out[:6], ref):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape, name
+        assert np.abs(a - b).max() <= 1e-5 * np.abs(b).max(), name
+    assert np.asarray(out[6]).all()
+    if iters:       # the check says something: the scaling moved
+        assert np.abs(np.asarray(ref[3]) - (1.0 if st is None else 0.0)).max() > 1e-2
+
+
+def test_scale_kernel_sanitises_and_symmetrises():
+    """A non-finite entry of P, q or A is flagged and set to 0; with p_symmetric=False P is
+    replaced by (P + Pᵀ)/2 first, as admm._solve_flat does."""
+    from mjx_loco.qp import admm
+    rng = np.random.default_rng(5)
+    (P, q, A), _ = _scale_inputs(rng, 4, 20, 30)
+    P = P + rng.normal(size=P.shape).astype(np.float32)          # not symmetric
+    P[1, 2, 3], q[2, 0], A[3, 4, 5] = np.inf, np.nan, -np.inf
+    out = fused.scale_call(P, q, A, None, 2, p_symmetric=False)
+    np.testing.assert_array_equal(np.asarray(out[6]), [True, False, False, False])
+    Pc, qc, Ac = (np.where(np.isfinite(a), a, 0.0).astype(np.float32) for a in (P, q, A))
+    ref = admm._ruiz(0.5 * (Pc + np.swapaxes(Pc, 1, 2)), qc, Ac, 2)
+    for a, b in zip(out[:6], ref):
+        assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-5 * np.abs(np.asarray(b)).max()
+
+
+def test_scale_kernel_in_the_controllers_solve():
+    """The controller's warm solve (one Ruiz step from the warm start's scaling) with the scale
+    kernel: XLA's scaling and flags, and a solution as close to a float64 solve as XLA's float32
+    one. (Not closer to XLA's than that: the scaled P and A differ from XLA's by float32 rounding,
+    and cond(K) up to 1e6 turns that into ~3e-4 of x after 50 iterations, about the float32
+    error itself.) A NaN in P is flagged as by XLA."""
+    from mjx_loco.control.tsid import controller_qp_settings
+    arrs, warm = _controller_ms(6)
+    st = dataclasses.replace(controller_qp_settings(), scale="xla", loop="xla").validate()
+    a = solve(*arrs, st, warm=warm)
+    k = solve(*arrs, dataclasses.replace(st, scale="pallas").validate(), warm=warm)
+    with jax.enable_x64(True):
+        x64 = np.asarray(solve(*(np.asarray(v, np.float64) for v in arrs),
+                               dataclasses.replace(st, max_cond=1e6).validate(), warm=warm).x)
+    scale = np.maximum(1.0, np.abs(x64).max(-1))
+    e_k = np.abs(np.asarray(k.x) - x64).max(-1) / scale
+    e_x = np.abs(np.asarray(a.x) - x64).max(-1) / scale
+    assert np.median(e_k) <= 1.5 * np.median(e_x) + 1e-6, (e_k, e_x)
+    assert e_k.max() <= 2 * e_x.max() + 1e-5, (e_k, e_x)
+    np.testing.assert_allclose(np.asarray(k.scale_d), np.asarray(a.scale_d), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(k.scale_c), np.asarray(a.scale_c), rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
+    P = np.array(arrs[0])
+    P[2, 0, 0] = np.nan
+    bad = solve(P, *arrs[1:], dataclasses.replace(st, scale="pallas").validate(), warm=warm)
+    assert int(np.asarray(bad.flags)[2]) & FLAG_NONFINITE_INPUT
+    assert not (np.asarray(bad.flags)[[0, 1, 3]] & FLAG_NONFINITE_INPUT).any()
+    assert np.isfinite(np.asarray(bad.x)).all()
+
+
+def test_scale_kernel_selection_and_errors():
+    with pytest.raises(UsageError, match="QPSettings.scale='gpu'; allowed: xla, pallas, auto"):
+        QPSettings.warm(scale="gpu").validate()
+    arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
+    if jax.default_backend() != "gpu":                  # 'auto' off the GPU is XLA's scaling, bit for bit
+        a = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, scale="auto"))
+        np.testing.assert_array_equal(np.asarray(a.x), np.asarray(solve(*arrs, XLA).x))
+    with jax.enable_x64(True):
+        with pytest.raises(UsageError, match="scale='pallas' needs float32"):
+            solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, scale="pallas"))
+
+
+@pytest.mark.parametrize("start", [True, False])
+def test_scale_kernel_lowers_to_triton(start, lower_triton):
+    """As test_loop_kernel_lowers_to_triton, for the scale kernel at the closed chain's n 38 /
+    m 42, with a start scaling (the controller's 1 kHz solve) and from the identity with 10 steps
+    (its tick solve)."""
+    def one(P, q, A, d, e, c):
+        out = fused.scale_call(P[None], q[None], A[None], (d[None], e[None], c[None]) if start else None,
+                               1 if start else 10, True, interpret=False)
+        return [o[0] for o in out]
+
+    n, m, B = 38, 42, 3
+    assert lower_triton(one, [(B, n, n), (B, n), (B, m, n), (B, n), (B, m), (B,)]) == [True]
+
+
+# --- QPSettings.residuals="pallas": the residuals in one pass over P and A ---------------------
+
+def test_residual_kernel_matches_xla_products():
+    """residual_call's norms equal the XLA finish's (A x, P x, Aᵀ y on the sanitised data) and the
+    certificate's ‖Aᵀ v‖∞, at n 38 / m 42 (not powers of 2: a padding leak shows), with a
+    non-finite entry in P and A (counted as 0) and a non-symmetric P (symmetrised)."""
+    rng = np.random.default_rng(8)
+    B, n, m = 4, 38, 42
+    P, q, A = (rng.normal(size=s).astype(np.float32) for s in ((B, n, n), (B, n), (B, m, n)))
+    x, z, y, v = (rng.normal(size=s).astype(np.float32) for s in ((B, n), (B, m), (B, m), (B, m)))
+    P[0, 1, 2], A[1, 3, 4], q[2, 5] = np.inf, np.nan, -np.inf
+    for sym in (True, False):
+        st = np.asarray(fused.residual_call(P, q, A, x, z, y, v, p_symmetric=sym))
+        P0, q0, A0 = (np.where(np.isfinite(a), a, 0.0).astype(np.float64) for a in (P, q, A))
+        if not sym:
+            P0 = 0.5 * (P0 + np.swapaxes(P0, 1, 2))
+        Ax, Px = np.einsum("bij,bj->bi", A0, x), np.einsum("bij,bj->bi", P0, x)
+        Aty, Atv = np.einsum("bij,bi->bj", A0, y), np.einsum("bij,bi->bj", A0, v)
+        want = [np.abs(Ax - z).max(-1), np.abs(Px + q0 + Aty).max(-1), np.abs(Ax).max(-1), np.abs(Px).max(-1),
+                np.abs(Aty).max(-1), np.abs(q0).max(-1), np.abs(Atv).max(-1)]
+        cols = [fused.RS_PRIM, fused.RS_DUAL, fused.RS_AX, fused.RS_PX, fused.RS_ATY, fused.RS_Q, fused.RS_ATV]
+        for k, w in zip(cols, want):
+            np.testing.assert_allclose(st[:, k], w, rtol=1e-5, err_msg=str((sym, k)))
+
+
+def test_residual_kernel_in_the_solve():
+    """A warm solve with the residual kernel reports XLA's residuals, tolerances and flags, on
+    random QPs and on an infeasible one (x_0 ≥ 1 and x_0 ≤ 0, as test_qp's), whose
+    certificate goes through the kernel's Aᵀ(E∘Δy)."""
+    arrs = list(_f32(_random_qps(np.random.default_rng(9), 5, 20, 30)))
+    A, l, u = arrs[2].copy(), arrs[3].copy(), arrs[4].copy()
+    A[4] = 0.0                               # x0 >= 1 and x0 <= 0, every other row free
+    A[4, 0, 0] = A[4, 1, 0] = 1.0
+    l[4], u[4] = -np.inf, np.inf
+    l[4, 0], u[4, 1] = 1.0, 0.0
+    arrs[2:] = A, l, u
+    st = QPSettings.warm(200, prox_every=10)
+    a = solve(*arrs, st)
+    k = solve(*arrs, dataclasses.replace(st, residuals="pallas").validate())
+    np.testing.assert_array_equal(np.asarray(k.x), np.asarray(a.x))       # the iterations are the same
+    # equal to the float32 error bound of length-n sums, n·ε·(the terms' size): the summation
+    # orders differ
+    x, y = np.asarray(a.x, np.float64), np.asarray(a.y, np.float64)
+    size_p = np.abs(np.einsum("bij,bj->bi", A, x)).max(-1)
+    size_d = (np.abs(np.einsum("bij,bj->bi", arrs[0], x)).max(-1) + np.abs(np.einsum("bij,bi->bj", A, y)).max(-1)
+              + np.abs(arrs[1]).max(-1))
+    eps = 20 * np.finfo(np.float32).eps
+    assert (np.abs(np.asarray(k.prim_res) - np.asarray(a.prim_res)) <= eps * (1 + size_p)).all()
+    assert (np.abs(np.asarray(k.dual_res) - np.asarray(a.dual_res)) <= eps * (1 + size_d)).all()
+    np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
+    assert int(np.asarray(a.flags)[4]) & FLAG_PRIMAL_INFEASIBLE      # the check says something
+    assert not (np.asarray(a.flags)[:4] & FLAG_PRIMAL_INFEASIBLE).any()
+    with pytest.raises(UsageError, match="QPSettings.residuals='cpu'; allowed: xla, pallas, auto"):
+        QPSettings.warm(residuals="cpu").validate()
+
+
+def test_residual_kernel_lowers_to_triton(lower_triton):
+    def one(P, q, A, x, z, y, v):
+        return fused.residual_call(P[None], q[None], A[None], x[None], z[None], y[None], v[None], True,
+                                   interpret=False)[0]
+
+    n, m, B = 38, 42, 3
+    assert lower_triton(one, [(B, n, n), (B, n), (B, m, n), (B, n), (B, m), (B, m), (B, m)]) == [True]

@@ -315,19 +315,26 @@ def _time_stream(fn, args, reps):
     return (time.perf_counter() - t0) / reps
 
 
-def _loop_settings(warm_s, loop_warps=(), other_form=False):
+def _loop_settings(warm_s, loop_warps=(), other_form=False, passes=None):
     """The loop-kernel rows: "loopk" is the warm XLA row's settings with the iterations as one
     Pallas kernel per QP (QPSettings.loop="pallas"; XLA's setup, so it keeps the warm-started
     scaling); "loopk-wK" the same at K Triton warps per program; with other_form (--loop-sym) the
     same rows in the other matvec form. The controller's own form is "symmetric" since session 10,
     so comparing against it needs "einsum" (rows loopk-einsum*): a "-sym" row would time the same
-    program twice, as session 27's H100 run did under two names."""
-    base = dataclasses.replace(warm_s, loop="pallas").validate()
+    program twice, as session 27's H100 run did under two names. `passes`: the loop rows'
+    QPSettings.scale and .residuals (the controller's, a dict); when either is not "xla", a
+    "loopk-xlapasses" row has XLA's for both, so one run times the scale and residual kernels
+    against them."""
+    passes = passes or {}
+    base = dataclasses.replace(warm_s, loop="pallas", **passes).validate()
     other = ("-einsum", "einsum") if base.matvec == "symmetric" else ("-sym", "symmetric")
     forms = [("", base.matvec)] + ([other] if other_form else [])
-    return {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
+    rows = {f"loopk{tag}{'' if w is None else f'-w{w}'}": dataclasses.replace(
                 base, matvec=mv, pallas_warps=base.pallas_warps if w is None else w).validate()
             for tag, mv in forms for w in [None] + list(loop_warps)}
+    if any(v != "xla" for v in passes.values()):
+        rows["loopk-xlapasses"] = dataclasses.replace(base, scale="xla", residuals="xla").validate()
+    return rows
 
 
 def _main(argv: Sequence[str] | None = None) -> None:
@@ -347,9 +354,12 @@ def _main(argv: Sequence[str] | None = None) -> None:
     bw, bw_src = _bandwidth(dev_name, a.bandwidth)
     cold_s = QPSettings()
     warm_s, warm_src = controller_settings(a.warm_iters)
-    # the "warm" rows: the XLA program, XLA's loop too (the controller's loop="auto" runs the loop
-    # kernel on a GPU: that is the "loopk" row)
-    warm_s = dataclasses.replace(warm_s, backend="xla", loop="xla")
+    # the "warm" rows: the XLA program, XLA's loop, scaling and residuals too. On a GPU the
+    # controller's loop="auto" runs the loop kernel and its scale="auto", residuals="auto" the scale
+    # and residual kernels: that is the "loopk" row; the "loopk-xlapasses" row has the loop kernel
+    # with XLA's scaling and residuals
+    ctrl_passes = dict(scale=warm_s.scale, residuals=warm_s.residuals)
+    warm_s = dataclasses.replace(warm_s, backend="xla", loop="xla", scale="xla", residuals="xla")
     if a.warm_scaling is not None:
         warm_s = dataclasses.replace(warm_s, **(dict(scaling=1, warm_scaling=True) if a.warm_scaling
                                                  else dict(scaling=10, warm_scaling=False))).validate()
@@ -364,7 +374,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
     if speed:
         cold_s = dataclasses.replace(cold_s, **speed).validate()
         warm_s = dataclasses.replace(warm_s, **speed).validate()
-    loop_s = _loop_settings(warm_s, a.loop_warps, a.loop_sym) if "pallas" in a.warm_backends else {}
+    loop_s = _loop_settings(warm_s, a.loop_warps, a.loop_sym, ctrl_passes) if "pallas" in a.warm_backends else {}
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,
                   platform=dev.platform, host=platform.node(), python=platform.python_version(),

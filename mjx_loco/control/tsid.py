@@ -760,6 +760,8 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("pallas_warps", 2)
     kw.setdefault("matvec", "symmetric")
     kw.setdefault("p_symmetric", True)      # build_qp's P is symmetric by construction (session 28)
+    kw.setdefault("scale", "auto")          # the sanitising and Ruiz step as one kernel on a GPU (session 29)
+    kw.setdefault("residuals", "auto")      # the residuals as one kernel on a GPU (session 29)
     return QPSettings.warm(iters, **kw)
 
 

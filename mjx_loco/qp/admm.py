@@ -85,6 +85,7 @@ FLAGS_FAILED = (FLAG_NONFINITE_INPUT | FLAG_BOUNDS_INVERTED | FLAG_FACTOR_FAILED
 BACKENDS = ("xla", "pallas", "auto")
 TRIANGULAR = ("trsm", "blocked", "blocked_chol", "auto")   # QPSettings.triangular
 LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
+SCALES = ("xla", "pallas", "auto")         # QPSettings.scale
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
 
 @dataclasses.dataclass(frozen=True)
@@ -194,6 +195,22 @@ class QPSettings:
     # norms along rows, BENCHMARKS.md). A non-symmetric P is then not an error but another QP
     # (K's lower triangle is what the factorisation reads).
     p_symmetric: bool = False
+    # How the XLA backend sanitises and equilibrates P, q, A: "xla" (_ruiz's batched reductions) or
+    # "pallas" (one kernel per QP that loads P and A once and runs every Ruiz step in registers:
+    # qp/fused.py scale_call; float32; interpreted off the GPU). "auto": pallas on a GPU in float32,
+    # else xla. Same algebra as _ruiz, up to the order of rounding (tests/test_qp_fused.py). Why:
+    # XLA's one warm-started step read P and A four times in ~8 kernels, ~0.5 ms of the
+    # controller's 3.56 ms warm solve at 16384 QPs on an H100 (session 28's trace); the kernel takes
+    # 234 µs of it (session 29). The default stays "xla" (one program everywhere); the controller
+    # uses "auto" (control.tsid.controller_qp_settings).
+    scale: str = "xla"
+    # The same for the residuals after the iterations: "xla" (A x, P x, Aᵀ y and the primal-
+    # infeasibility test's Āᵀ Δy as four batched reductions over A and P) or "pallas" (one kernel
+    # per QP, one pass over P and A: qp/fused.py residual_call; float32). "auto": pallas on a GPU
+    # in float32. Polishing's residuals (the cold default) stay XLA's. The controller uses "auto".
+    # With both kernels the controller's warm solve took 3.28 against 3.70-3.75 ms per 16384 QPs
+    # streamed on an H100, alternated in one process (session 29, BENCHMARKS.md).
+    residuals: str = "xla"
 
     @staticmethod
     def warm(iters: int = 25, **kw) -> "QPSettings":
@@ -253,6 +270,10 @@ class QPSettings:
         if self.loop == "pallas" and any(k < self.iters for k in self.rho_updates):
             bad(f"QPSettings.loop='{self.loop}' runs no ρ update; got rho_updates={self.rho_updates!r} within "
                 f"iters={self.iters} (use rho_updates=(), as QPSettings.warm does, or loop='auto')")
+        if self.scale not in SCALES:
+            bad(f"QPSettings.scale={self.scale!r}; allowed: {', '.join(SCALES)}")
+        if self.residuals not in SCALES:
+            bad(f"QPSettings.residuals={self.residuals!r}; allowed: {', '.join(SCALES)}")
         if not isinstance(self.p_symmetric, bool):
             bad(f"QPSettings.p_symmetric={self.p_symmetric!r}; must be True or False")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
@@ -663,12 +684,10 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     dtype = q.dtype
     big = jnp.asarray(settings.inf_bound, dtype)
     flags = jnp.zeros(q.shape[:1], jnp.int32)
+    P_in, q_in, A_in = P, q, A
 
     # --- sanitise inputs -------------------------------------------------------------
-    fin_in = (jnp.all(jnp.isfinite(P), axis=(-2, -1)) & jnp.all(jnp.isfinite(q), -1)
-              & jnp.all(jnp.isfinite(A), axis=(-2, -1)) & ~jnp.any(jnp.isnan(l), -1)
-              & ~jnp.any(jnp.isnan(u), -1))
-    flags = flags | jnp.where(fin_in, 0, FLAG_NONFINITE_INPUT)
+    fin_lu = ~jnp.any(jnp.isnan(l), -1) & ~jnp.any(jnp.isnan(u), -1)
     P = jnp.where(jnp.isfinite(P), P, 0.0)
     if not settings.p_symmetric:
         P = 0.5 * (P + jnp.swapaxes(P, -1, -2))
@@ -684,7 +703,17 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     P0, q0, A0 = P, q, A   # unscaled (sanitised) data for the residuals
 
     # --- scaling ---------------------------------------------------------------------
-    Ps, qs, As, D, E, cs = _ruiz(P, q, A, settings.scaling, start=wscale)
+    if _use_pass_kernel(settings, "scale", dtype):
+        # the sanitising and _ruiz as one kernel per QP, on the raw inputs (qp/fused.py scale_call);
+        # P, q, A above remain for the residuals, where XLA fuses them into the finish's products
+        from mjx_loco.qp import fused
+        Ps, qs, As, D, E, cs, fin_pqa = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
+                                                         settings.p_symmetric)
+    else:
+        fin_pqa = (jnp.all(jnp.isfinite(P_in), axis=(-2, -1)) & jnp.all(jnp.isfinite(q_in), -1)
+                   & jnp.all(jnp.isfinite(A_in), axis=(-2, -1)))
+        Ps, qs, As, D, E, cs = _ruiz(P, q, A, settings.scaling, start=wscale)
+    flags = flags | jnp.where(fin_pqa & fin_lu, 0, FLAG_NONFINITE_INPUT)
     ls = jnp.where(lo_inf, -big, jnp.clip(E * l, -big, big))
     us = jnp.where(hi_inf, big, jnp.clip(E * u, -big, big))
     is_free = lo_inf & hi_inf
@@ -729,14 +758,11 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     dy = y - y_prev
     ndy = _amax(dy)
     dyn = dy / jnp.maximum(ndy, DIVISION_TOL)[:, None]
-    Atdy = _amax(jnp.einsum("bij,bi->bj", As, dyn, precision=HIGHEST) / D)  # unscale columns
     sup = jnp.sum(jnp.where(hi_inf, jnp.where(dyn > 0, jnp.inf, 0.0), us * jnp.maximum(dyn, 0.0))
                   + jnp.where(lo_inf, jnp.where(dyn < 0, jnp.inf, 0.0), ls * jnp.minimum(dyn, 0.0)), -1)
-    pinf = (ndy > 1e-6) & (Atdy < settings.eps_prim_inf) & (sup < -settings.eps_prim_inf)
-    flags = flags | jnp.where(pinf, FLAG_PRIMAL_INFEASIBLE, 0)
 
     # --- unscale, make finite, residuals ---------------------------------------------
-    def finish(xs, zs, ys):
+    def unscale(xs, zs, ys):
         x = D * xs
         z = zs / E
         y = E * ys / cs[:, None]
@@ -744,16 +770,23 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         x = jnp.clip(jnp.where(jnp.isfinite(x), x, 0.0), -big, big)
         z = jnp.clip(jnp.where(jnp.isfinite(z), z, 0.0), l, u)
         y = jnp.clip(jnp.where(jnp.isfinite(y), y, 0.0), -big, big)
-        Ax = _mv(A0, x)
-        Px = _mv(P0, x)
-        Aty = _mtv(A0, y)
-        prim = _amax(Ax - z)
-        dual = _amax(Px + q0 + Aty)
+        return x, z, y, fin
+
+    def finish(xs, zs, ys, norms=None):
+        """Unscaled (x, z, y), OSQP's residuals and tolerances, finiteness. `norms`: the residual
+        norms (prim, dual, |Ax|, |Px|, |Aᵀy|, |q|) of (x, z, y) if already made (the kernel)."""
+        x, z, y, fin = unscale(xs, zs, ys)
+        if norms is None:
+            Ax = _mv(A0, x)
+            Px = _mv(P0, x)
+            Aty = _mtv(A0, y)
+            norms = (_amax(Ax - z), _amax(Px + q0 + Aty), _amax(Ax), _amax(Px), _amax(Aty), _amax(q0))
+        prim, dual, nAx, nPx, nAty, nq = norms
         # residuals can overflow for garbage input; keep them finite
         prim = jnp.where(jnp.isfinite(prim), prim, big)
         dual = jnp.where(jnp.isfinite(dual), dual, big)
-        eps_p = settings.eps_abs + settings.eps_rel * jnp.maximum(_amax(Ax), _amax(z))
-        eps_d = settings.eps_abs + settings.eps_rel * jnp.maximum(jnp.maximum(_amax(Px), _amax(Aty)), _amax(q0))
+        eps_p = settings.eps_abs + settings.eps_rel * jnp.maximum(nAx, _amax(z))
+        eps_d = settings.eps_abs + settings.eps_rel * jnp.maximum(jnp.maximum(nPx, nAty), nq)
         return x, z, y, prim, dual, eps_p, eps_d, fin
 
     # jaxlib's CPU LAPACK kernels (getrf, trsm, potrf) each wait on the shared intra-op pool;
@@ -764,7 +797,21 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     if settings.polish_rounds:
         xs, Ps, qs, As = jax.lax.optimization_barrier((xs, Ps, qs, As))
     zs_admm, ys_admm = z, y
-    x, z, y, prim, dual, eps_p, eps_d, fin_out = finish(xs, z, y)
+    if _use_pass_kernel(settings, "residuals", dtype):
+        # the residuals and the certificate's product in one pass over P and A (qp/fused.py
+        # residual_call): ‖Āᵀ Δy / D‖∞ = ‖Aᵀ (E∘Δy)‖∞ on the unscaled A
+        from mjx_loco.qp import fused
+        xu, zu, yu, _ = unscale(xs, z, y)
+        st = fused.residual_call(P_in, q_in, A_in, xu, zu, yu, E * dyn, settings.p_symmetric)
+        norms = tuple(st[:, k] for k in (fused.RS_PRIM, fused.RS_DUAL, fused.RS_AX, fused.RS_PX, fused.RS_ATY,
+                                         fused.RS_Q))
+        Atdy = st[:, fused.RS_ATV]
+    else:
+        norms = None
+        Atdy = _amax(jnp.einsum("bij,bi->bj", As, dyn, precision=HIGHEST) / D)  # unscale columns
+    pinf = (ndy > 1e-6) & (Atdy < settings.eps_prim_inf) & (sup < -settings.eps_prim_inf)
+    flags = flags | jnp.where(pinf, FLAG_PRIMAL_INFEASIBLE, 0)
+    x, z, y, prim, dual, eps_p, eps_d, fin_out = finish(xs, z, y, norms)
     ok_dummy = jnp.zeros(q.shape[:1], bool)
     if settings.polish_rounds:
         # Polishing rounds: the first guesses the active set from ADMM's (z, y) as OSQP does;
@@ -875,6 +922,20 @@ def _use_fused(settings, dtype) -> bool:
             raise UsageError(f"QPSettings.backend='pallas' cannot run {why}; use backend='xla' or 'auto'")
         return True
     return why is None and jax.default_backend() == "gpu"     # auto
+
+
+def _use_pass_kernel(settings, field, dtype) -> bool:
+    """QPSettings.scale / .residuals (`field`): run that pass over P and A as qp/fused.py's kernel?"""
+    mode = getattr(settings, field)
+    if mode == "xla":
+        return False
+    ok = jnp.dtype(dtype) == jnp.float32
+    if mode == "pallas":
+        if not ok:
+            raise UsageError(f"QPSettings.{field}='pallas' needs float32; got dtype {jnp.dtype(dtype).name}; "
+                             f"use {field}='auto' or 'xla'")
+        return True
+    return ok and jax.default_backend() == "gpu"     # auto
 
 
 def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:

@@ -378,8 +378,9 @@ def _has_gpu_backend() -> bool:
     return jax.default_backend() == "gpu"
 
 
-def _program_specs(settings, interpret):
-    """One program per QP: (interpret, vector BlockSpec, matrix BlockSpec, pallas_call kwargs)."""
+def _program_specs(warps, interpret):
+    """One program per QP at `warps` Triton warps: (interpret, vector BlockSpec, matrix BlockSpec,
+    pallas_call kwargs)."""
     from jax.experimental import pallas as pl
 
     if interpret is None:
@@ -389,7 +390,7 @@ def _program_specs(settings, interpret):
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plt
-        kw["compiler_params"] = plt.CompilerParams(num_warps=settings.pallas_warps, num_stages=1)
+        kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=1)
     return interpret, vec, mat, kw
 
 
@@ -411,7 +412,7 @@ def fused_call(P, q, A, l, u, wx, wz, wy, rho, settings, max_cond, interpret=Non
     args = (_pad(P, (N, N)), _pad(q, (N,)), _pad(A, (M, N)), _pad(l, (M,), -big), _pad(u, (M,), big),
             _pad(wx, (N,)), _pad(wz, (M,)), _pad(wy, (M,)),
             jnp.broadcast_to(rho.astype(f32)[:, None], (Bn, _NSTAT)))
-    interpret, vec, mat, kw = _program_specs(settings, interpret)
+    interpret, vec, mat, kw = _program_specs(settings.pallas_warps, interpret)
     # the kernel reads its static numbers off the (frozen) settings, with the resolved cond cap
     kernel = functools.partial(_kernel, n=n, m=m, cfg=dataclasses.replace(settings, max_cond=float(max_cond)))
     x, z, y, st = pl.pallas_call(
@@ -554,7 +555,7 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
     args = ((_pad(S, (m, M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
             + tuple(a.astype(f32) for a in (qs, xc, z, y, rho_vec, ls, us))
             + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)),))
-    interpret, vec, mat, kw = _program_specs(settings, interpret)
+    interpret, vec, mat, kw = _program_specs(settings.pallas_warps, interpret)
     kernel = functools.partial(_loop_kernel, n=n, m=m, big=big, iters=int(settings.iters),
                                prox_every=int(settings.prox_every), alpha=float(settings.alpha),
                                sym=settings.matvec == "symmetric")
@@ -570,3 +571,199 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
         name="mjx_loco_qp_loop",
         **kw,
     )(*args)
+
+
+# ------------------------------------------------------------------------------------------
+# The sanitising and the equilibration as one kernel per QP (QPSettings.scale="pallas").
+#
+# Why (session 29): in the controller's warm solve on an H100 (16384 QPs, n 38, m 42; session 28's
+# trace, experiments/warm_gap.py) XLA runs admm._ruiz's one warm-started step as ~8 kernels that
+# read P and A four times between them (the row norms of P before and after the step, the column
+# and the row norms of A: a column reduction over A alone took 150 µs) and then write the scaled
+# P, A (and ρ∘A for the K gemm): ~0.5 ms of the 3.56. A program here loads its P and A once
+# (12 kB), does the norms and every Ruiz step in registers, and writes the scaled P̄, Ā, q̄ and the
+# scaling: ~25 kB a QP, ~0.15 ms at the card's bandwidth. Prediction before timing (METHOD.md):
+# the warm solve −0.3 ms (±0.1) at 16384 QPs on an H100.
+
+# Triton warps of the scale and residual kernels (speed only). 4: 64 × 64 tiles of P and A are 32 + 32
+# registers a thread. On an H100 (session 29, docs/bench/h100-s29/) the warm solve took the same time
+# at 2 warps (3.108 and 3.099 ms against 3.117 and 3.076 at 4, alternated in one call); the scale
+# kernel alone was 234 µs at 4 and 252 at 2 (traces of two calls), the residual kernel 102 and 88.
+_SCALE_WARPS = 4
+
+
+def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref,
+                  *, n, m, iters, has_start, p_symmetric):
+    """admm._solve_flat's sanitising of P, q, A and admm._ruiz (with its start scaling), for one QP.
+    Writes P̄ = c·D P D, q̄ = c·D q, Ā = E A D, D, E, and a stats row [c, inputs finite, ...]."""
+    from jax.experimental.pallas import triton as plt
+    from mjx_loco.qp import admm as _a   # constants and _limit only (no cycle at import time)
+
+    N, M = q_ref.shape[-1], e0_ref.shape[-1]
+    iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
+
+    def mask2(r, c, R, C):
+        return ((jax.lax.broadcasted_iota(jnp.int32, (R, C), 0) < r)
+                & (jax.lax.broadcasted_iota(jnp.int32, (R, C), 1) < c))
+
+    mP, mA = mask2(n, n, N, N), mask2(m, n, M, N)
+    P = plt.load(P_ref, mask=mP, other=0.0)           # the tile past the true n, m reads as 0
+    A = plt.load(A_ref, mask=mA, other=0.0)
+    q = plt.load(q_ref, mask=iN < n, other=0.0)
+    fin_in = _allf(_fin(P)) & _allf(_fin(A)) & _allf(_fin(q))
+    P = jnp.where(_fin(P), P, 0.0)
+    A = jnp.where(_fin(A), A, 0.0)
+    q = jnp.where(_fin(q), q, 0.0)
+    if not p_symmetric:
+        P = 0.5 * (P + P.T)
+
+    def pos(v):          # a start scaling's non-finite or non-positive entries count as 1 (admm._ruiz)
+        return jnp.where(_fin(v) & (v > 0.0), v, 1.0)
+
+    ones_N = (iN >= 0).astype(jnp.float32)            # traced ones (loop carries must be IR values)
+    ones_M = (iM >= 0).astype(jnp.float32)
+    if has_start:
+        # padded entries read as 1: they scale only the zero rows and columns of the tiles
+        D = pos(plt.load(d0_ref, mask=iN < n, other=1.0))
+        E = pos(plt.load(e0_ref, mask=iM < m, other=1.0))
+        c = pos(jnp.max(c0_ref[...]))                 # the wrapper broadcasts c0 over the row
+    else:
+        D, E, c = ones_N, ones_M, jnp.max(ones_N)
+
+    _limit = _a._limit
+
+    def norms(D, E):
+        # admm._ruiz's norms: P's column norms as its row norms (P is symmetric here), |A|'s column
+        # and row norms, each with the current D, E folded in
+        absP, absA = jnp.abs(P), jnp.abs(A)
+        return (D * jnp.max(absP * D[None, :], axis=1), D * jnp.max(absA * E[:, None], axis=0),
+                E * jnp.max(absA * D[None, :], axis=1))
+
+    def step(_, carry):
+        D, E, c, pc, ac, ar = carry
+        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(c * pc, ac)))
+        Et = 1.0 / jnp.sqrt(_limit(ar))
+        # the padded entries stay 1: their norms are 0, and _limit maps 0 to 1
+        D, E = D * Dt, E * Et
+        pc, ac, ar = norms(D, E)
+        # the mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
+        ct = jnp.maximum(_limit(c * (jnp.sum(pc) / n)), _limit(c * _amax(q * D)))
+        return D, E, c / _limit(ct), pc, ac, ar
+
+    if iters:
+        D, E, c, *_ = jax.lax.fori_loop(0, iters, step, (D, E, c) + norms(D, E))
+    plt.store(Ps_ref, P * (c * D[:, None] * D[None, :]), mask=mP)
+    plt.store(As_ref, A * (E[:, None] * D[None, :]), mask=mA)
+    plt.store(qs_ref, q * (c * D), mask=iN < n)
+    plt.store(d_ref, D, mask=iN < n)
+    plt.store(e_ref, E, mask=iM < m)
+    iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
+    st_ref[...] = jnp.where(iS == 0, c, jnp.where(iS == 1, fin_in.astype(jnp.float32), 0.0))
+
+
+def scale_call(P, q, A, start, iters, p_symmetric, interpret=None):
+    """The scale kernel on flat float32 batches P (B,n,n), q (B,n), A (B,m,n); `start` None or
+    (D0 (B,n), E0 (B,m), c0 (B,)) as admm._ruiz takes it. Returns (P̄, q̄, Ā, D, E, c, finite):
+    admm._ruiz's outputs on admm._solve_flat's sanitised P, q, A (non-finite entries set to 0,
+    P symmetrised unless `p_symmetric`), and whether P, q, A were all finite. The arrays go in and
+    come out unpadded: each program's block is the power-of-2 tile, its rows and columns past the
+    true n, m masked. `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = q.shape
+    m = A.shape[1]
+    N, M = padded_sizes(n, m)
+    f32 = jnp.float32
+    if start is None:
+        d0, e0, c0 = jnp.ones((Bn, n), f32), jnp.ones((Bn, m), f32), jnp.ones((Bn,), f32)
+    else:
+        d0, e0, c0 = (jnp.broadcast_to(jnp.asarray(v, f32), s) for v, s in zip(start, ((Bn, n), (Bn, m), (Bn,))))
+    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    kernel = functools.partial(_scale_kernel, n=n, m=m, iters=int(iters), has_start=start is not None,
+                               p_symmetric=bool(p_symmetric))
+    Ps, qs, As, D, E, st = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, n, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
+                   jax.ShapeDtypeStruct((Bn, m, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
+                   jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
+        grid=(Bn,),
+        in_specs=[mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)],
+        out_specs=(mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)),
+        interpret=interpret,
+        name="mjx_loco_qp_scale",
+        **kw,
+    )(P.astype(f32), q.astype(f32), A.astype(f32), d0, e0, jnp.broadcast_to(c0[:, None], (Bn, _NSTAT)))
+    return Ps, qs, As, D, E, st[:, 0], st[:, 1] > 0.5
+
+
+# ------------------------------------------------------------------------------------------
+# The residuals and the infeasibility test's Aᵀ product as one kernel per QP
+# (QPSettings.residuals="pallas").
+#
+# Why (session 29): after the iterations, admm._solve_flat reads the unscaled P and A again for
+# OSQP's residuals (A x, P x, Aᵀ y) and the scaled A for the certificate's Aᵀ Δy: four batched
+# reductions, two of them along A's columns (148 µs for Aᵀ y alone on an H100, session 28's
+# trace), plus the finiteness check of P. A program here loads P and A once (12 kB) and makes all
+# four products in registers. Prediction before timing: −0.2 ms (±0.1) of the controller's warm
+# solve at 16384 QPs on an H100.
+
+# Columns of the residual kernel's output row.
+RS_PRIM, RS_DUAL, RS_AX, RS_PX, RS_ATY, RS_Q, RS_ATV = range(7)
+
+
+def _residual_kernel(P_ref, q_ref, A_ref, x_ref, z_ref, y_ref, v_ref, st_ref, *, n, m, p_symmetric):
+    from jax.experimental.pallas import triton as plt
+
+    N, M = x_ref.shape[-1], z_ref.shape[-1]
+    iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
+
+    def mask2(r, c, R, C):
+        return ((jax.lax.broadcasted_iota(jnp.int32, (R, C), 0) < r)
+                & (jax.lax.broadcasted_iota(jnp.int32, (R, C), 1) < c))
+
+    P = plt.load(P_ref, mask=mask2(n, n, N, N), other=0.0)
+    A = plt.load(A_ref, mask=mask2(m, n, M, N), other=0.0)
+    P = jnp.where(_fin(P), P, 0.0)                     # admm._solve_flat's sanitised P0, A0, q0
+    A = jnp.where(_fin(A), A, 0.0)
+    if not p_symmetric:
+        P = 0.5 * (P + P.T)
+    q = plt.load(q_ref, mask=iN < n, other=0.0)
+    q = jnp.where(_fin(q), q, 0.0)
+    x = plt.load(x_ref, mask=iN < n, other=0.0)
+    z, y, v = (plt.load(r, mask=iM < m, other=0.0) for r in (z_ref, y_ref, v_ref))
+    Ax, Px = _kmv(A, x), _kmv(P, x)
+    Aty, Atv = _kmtv(A, y), _kmtv(A, v)
+    vals = (_amax(Ax - z), _amax(Px + q + Aty), _amax(Ax), _amax(Px), _amax(Aty), _amax(q), _amax(Atv))
+    iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
+    st = jnp.zeros(st_ref.shape, jnp.float32)
+    for k, val in enumerate(vals):
+        st = jnp.where(iS == k, val, st)
+    st_ref[...] = st
+
+
+def residual_call(P, q, A, x, z, y, v, p_symmetric, interpret=None):
+    """On flat float32 batches of the unscaled inputs P (B,n,n), q (B,n), A (B,m,n) (as given:
+    non-finite entries count as 0, and P is symmetrised unless `p_symmetric`, as admm._solve_flat
+    sanitises them) and x (B,n), z, y, v (B,m): a (B, 16) array whose columns RS_* are
+    ‖Ax − z‖∞, ‖Px + q + Aᵀy‖∞, ‖Ax‖∞, ‖Px‖∞, ‖Aᵀy‖∞, ‖q‖∞ and ‖Aᵀv‖∞ (the primal-infeasibility
+    test's ‖Āᵀ Δy / D‖∞ with v = E∘Δy). Unpadded operands, as scale_call's."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = q.shape
+    m = A.shape[1]
+    N, M = padded_sizes(n, m)
+    f32 = jnp.float32
+    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    kernel = functools.partial(_residual_kernel, n=n, m=m, p_symmetric=bool(p_symmetric))
+    return pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((Bn, _NSTAT), f32),
+        grid=(Bn,),
+        in_specs=[mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(M), vec(M)],
+        out_specs=vec(_NSTAT),
+        interpret=interpret,
+        name="mjx_loco_qp_residuals",
+        **kw,
+    )(*(a.astype(f32) for a in (P, q, A, x, z, y, v)))
