@@ -736,6 +736,11 @@ def controller_qp_settings(iters: int = 50, **kw):
       went from 3.90 to 3.56 ms per 16384 QPs on an H100, and bench.qp's controller row from 4.02M
       to 4.29M QPs/s streamed (BENCHMARKS.md, "Where the controller's warm solve spends its device
       time").
+    - `scale="auto", residuals="auto"` (session 29): on a GPU the sanitising with the Ruiz step, and
+      the residuals with the infeasibility test's product, run as one Pallas kernel per QP each
+      (qp/fused.py scale_call, residual_call), one pass over P and A apiece instead of XLA's ~12
+      kernels. On an H100 the warm solve's kernels went from 3.54 to 3.07 ms per 16384 QPs
+      (BENCHMARKS.md, "The sanitising, the Ruiz step and the residuals as kernels per QP").
     With TSIDConfig.single_stance (the env's default since session 9), on an H100 at 4096 envs:
     open chain 0.637 of bare physics with XLA's loop and the blocked inverse, 0.669-0.671 with the
     loop kernel and blocked_chol; closed chain 0.719 with them; 1024 flat closed-chain envs walk

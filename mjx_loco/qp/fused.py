@@ -49,6 +49,11 @@ Session 11 also put the factorisation alone (16×16 register tiles) and the fact
 iterations (one kernel) here; timed slower than XLA's factor on an H100 (BENCHMARKS.md, "The
 factor kernel and the one-kernel solve, timed"), both were removed in session 14 (the code is in
 git history at commit cf4c826).
+
+The file also holds the kernels that the XLA backend runs for single stages, one program per QP:
+the ADMM iterations (`loop_call`, QPSettings.loop, session 8), and since session 29 the sanitising
+with the Ruiz equilibration (`scale_call`, QPSettings.scale) and the residuals (`residual_call`,
+QPSettings.residuals). The controller's settings run all three on a GPU.
 """
 from __future__ import annotations
 
@@ -183,6 +188,39 @@ def _segments(S, Bt, X, qs, sig, rho_vec, ls, us, z, y, b, iters, prox_every, al
     return z, y, y_prev, b
 
 
+def _ruiz_tiles(P, A, q, D, E, c, iters, n):
+    """admm._ruiz inside a kernel: `iters` steps on the tiles P (N, N), A (M, N), q (N,) of one QP
+    (zero past the true n, m), from the scaling D (N,), E (M,), c (padded entries 1). Returns the
+    new (D, E, c); the padded entries stay 1 (their norms are 0, and _limit maps 0 to 1).
+
+    One pass per step over the ORIGINAL |P|, |A| with the current D, E folded in, the scaling applied
+    by the caller once at the end: admm._ruiz's form (the same scaling as OSQP's in-place loop; its
+    scaled data are one rounding from the exact ones instead of ~20). P must be symmetric: its
+    column norms are read as its row norms, as in admm._ruiz."""
+    from mjx_loco.qp import admm as _a   # _limit (no cycle at import time)
+    _limit = _a._limit      # OSQP limit_scaling, the XLA solver's own (one traced operand per select)
+
+    def norms(D, E):
+        # |P| and |A| formed here, not held across the loop: fewer registers in the scale kernel
+        absP, absA = jnp.abs(P), jnp.abs(A)
+        return (D * jnp.max(absP * D[None, :], axis=1), D * jnp.max(absA * E[:, None], axis=0),
+                E * jnp.max(absA * D[None, :], axis=1))
+
+    def step(_, carry):
+        D, E, c, pc, ac, ar = carry
+        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(c * pc, ac)))
+        Et = 1.0 / jnp.sqrt(_limit(ar))
+        D, E = D * Dt, E * Et
+        pc, ac, ar = norms(D, E)
+        # the mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
+        ct = jnp.maximum(_limit(c * (jnp.sum(pc) / n)), _limit(c * _amax(q * D)))
+        return D, E, c / _limit(ct), pc, ac, ar
+
+    if iters:
+        D, E, c, *_ = jax.lax.fori_loop(0, iters, step, (D, E, c) + norms(D, E))
+    return D, E, c
+
+
 def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
             x_ref, z_ref, y_ref, st_ref, *, n, m, cfg):
     from mjx_loco.qp import admm as _a   # constants only (no cycle at import time)
@@ -224,32 +262,9 @@ def _kernel(P_ref, q_ref, A_ref, l_ref, u_ref, wx_ref, wz_ref, wy_ref, rho_ref,
     u = jnp.minimum(jnp.maximum(u, -big), big)
 
     # --- modified Ruiz equilibration + cost scaling (admm._ruiz) --------------------------
-    _limit = _a._limit      # OSQP limit_scaling, the XLA solver's own (one traced operand per select)
-
-    # one pass per step over the ORIGINAL |P|, |A| with the current D, E folded in, the scaling
-    # applied once at the end: admm._ruiz's form (same scaling as OSQP's in-place loop; its
-    # scaled data are one rounding from the exact ones instead of ~20, as on the XLA path)
-    absP, absA = jnp.abs(P), jnp.abs(A)
-
-    def norms(D, E):
-        return (D * jnp.max(absP * D[:, None], axis=0), D * jnp.max(absA * E[:, None], axis=0),
-                E * jnp.max(absA * D[None, :], axis=1))
-
-    def ruiz(_, c):
-        D, E, cs, pc, ac, ar = c
-        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(cs * pc, ac)))
-        Et = 1.0 / jnp.sqrt(_limit(ar))
-        D, E = D * Dt, E * Et
-        pc, ac, ar = norms(D, E)
-        # mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
-        ct = jnp.maximum(_limit(cs * (jnp.sum(pc) / n)), _limit(cs * _amax(q * D)))
-        return D, E, cs / _limit(ct), pc, ac, ar
-
     ones_N = (iN >= 0).astype(jnp.float32)       # traced ones (loop carries must be IR values)
     ones_M = (iM >= 0).astype(jnp.float32)
-    D, E, cs = ones_N, ones_M, jnp.max(ones_N)
-    if cfg.scaling:
-        D, E, cs, *_ = jax.lax.fori_loop(0, cfg.scaling, ruiz, (D, E, cs) + norms(D, E))
+    D, E, cs = _ruiz_tiles(P, A, q, ones_N, ones_M, jnp.max(ones_N), cfg.scaling, n)
     Ps = P * (cs * D[:, None] * D[None, :])
     As = A * (E[:, None] * D[None, :])
     qs = q * (cs * D)
@@ -587,8 +602,7 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
 
 # Triton warps of the scale and residual kernels (speed only). 4: 64 × 64 tiles of P and A are 32 + 32
 # registers a thread. On an H100 (session 29, docs/bench/h100-s29/) the warm solve took the same time
-# at 2 warps (3.108 and 3.099 ms against 3.117 and 3.076 at 4, alternated in one call); the scale
-# kernel alone was 234 µs at 4 and 252 at 2 (traces of two calls), the residual kernel 102 and 88.
+# at 2 warps (3.108 and 3.099 ms against 3.117 and 3.076 at 4, alternated in one call; BENCHMARKS.md).
 _SCALE_WARPS = 4
 
 
@@ -597,7 +611,6 @@ def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, A
     """admm._solve_flat's sanitising of P, q, A and admm._ruiz (with its start scaling), for one QP.
     Writes P̄ = c·D P D, q̄ = c·D q, Ā = E A D, D, E, and a stats row [c, inputs finite, ...]."""
     from jax.experimental.pallas import triton as plt
-    from mjx_loco.qp import admm as _a   # constants and _limit only (no cycle at import time)
 
     N, M = q_ref.shape[-1], e0_ref.shape[-1]
     iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
@@ -631,28 +644,7 @@ def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, A
     else:
         D, E, c = ones_N, ones_M, jnp.max(ones_N)
 
-    _limit = _a._limit
-
-    def norms(D, E):
-        # admm._ruiz's norms: P's column norms as its row norms (P is symmetric here), |A|'s column
-        # and row norms, each with the current D, E folded in
-        absP, absA = jnp.abs(P), jnp.abs(A)
-        return (D * jnp.max(absP * D[None, :], axis=1), D * jnp.max(absA * E[:, None], axis=0),
-                E * jnp.max(absA * D[None, :], axis=1))
-
-    def step(_, carry):
-        D, E, c, pc, ac, ar = carry
-        Dt = 1.0 / jnp.sqrt(_limit(jnp.maximum(c * pc, ac)))
-        Et = 1.0 / jnp.sqrt(_limit(ar))
-        # the padded entries stay 1: their norms are 0, and _limit maps 0 to 1
-        D, E = D * Dt, E * Et
-        pc, ac, ar = norms(D, E)
-        # the mean over the TRUE n columns (padded columns have norm 0), as the unpadded solver
-        ct = jnp.maximum(_limit(c * (jnp.sum(pc) / n)), _limit(c * _amax(q * D)))
-        return D, E, c / _limit(ct), pc, ac, ar
-
-    if iters:
-        D, E, c, *_ = jax.lax.fori_loop(0, iters, step, (D, E, c) + norms(D, E))
+    D, E, c = _ruiz_tiles(P, A, q, D, E, c, iters, n)
     plt.store(Ps_ref, P * (c * D[:, None] * D[None, :]), mask=mP)
     plt.store(As_ref, A * (E[:, None] * D[None, :]), mask=mA)
     plt.store(qs_ref, q * (c * D), mask=iN < n)
