@@ -598,12 +598,19 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
 # P, A (and ρ∘A for the K gemm): ~0.5 ms of the 3.56. A program here loads its P and A once
 # (12 kB), does the norms and every Ruiz step in registers, and writes the scaled P̄, Ā, q̄ and the
 # scaling: ~25 kB a QP, ~0.15 ms at the card's bandwidth. Prediction before timing (METHOD.md):
-# the warm solve −0.3 ms (±0.1) at 16384 QPs on an H100.
+# the warm solve −0.3 ms (±0.1) at 16384 QPs on an H100. Measured (session 29, BENCHMARKS.md): −0.21 ms
+# on an H200, alternated with XLA's passes in one process; the kernel itself took 196 µs there.
 
 # Triton warps of the scale and residual kernels (speed only). 4: 64 × 64 tiles of P and A are 32 + 32
 # registers a thread. On an H100 (session 29, docs/bench/h100-s29/) the warm solve took the same time
 # at 2 warps (3.108 and 3.099 ms against 3.117 and 3.076 at 4, alternated in one call; BENCHMARKS.md).
 _SCALE_WARPS = 4
+
+
+def _mask2(r, c, R, C):
+    """In a kernel: the (R, C) tile's entries in the first r rows and c columns (a matrix's true part)."""
+    return ((jax.lax.broadcasted_iota(jnp.int32, (R, C), 0) < r)
+            & (jax.lax.broadcasted_iota(jnp.int32, (R, C), 1) < c))
 
 
 def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref,
@@ -616,11 +623,7 @@ def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, A
     iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
     iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
 
-    def mask2(r, c, R, C):
-        return ((jax.lax.broadcasted_iota(jnp.int32, (R, C), 0) < r)
-                & (jax.lax.broadcasted_iota(jnp.int32, (R, C), 1) < c))
-
-    mP, mA = mask2(n, n, N, N), mask2(m, n, M, N)
+    mP, mA = _mask2(n, n, N, N), _mask2(m, n, M, N)
     P = plt.load(P_ref, mask=mP, other=0.0)           # the tile past the true n, m reads as 0
     A = plt.load(A_ref, mask=mA, other=0.0)
     q = plt.load(q_ref, mask=iN < n, other=0.0)
@@ -698,7 +701,8 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None):
 # reductions, two of them along A's columns (148 µs for Aᵀ y alone on an H100, session 28's
 # trace), plus the finiteness check of P. A program here loads P and A once (12 kB) and makes all
 # four products in registers. Prediction before timing: −0.2 ms (±0.1) of the controller's warm
-# solve at 16384 QPs on an H100.
+# solve at 16384 QPs on an H100. Measured (session 29): −0.21 ms on an H200, and the two kernels
+# together −0.43 ms there and −0.45 ms on an H100 (BENCHMARKS.md).
 
 # Columns of the residual kernel's output row.
 RS_PRIM, RS_DUAL, RS_AX, RS_PX, RS_ATY, RS_Q, RS_ATV = range(7)
@@ -711,12 +715,8 @@ def _residual_kernel(P_ref, q_ref, A_ref, x_ref, z_ref, y_ref, v_ref, st_ref, *,
     iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
     iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
 
-    def mask2(r, c, R, C):
-        return ((jax.lax.broadcasted_iota(jnp.int32, (R, C), 0) < r)
-                & (jax.lax.broadcasted_iota(jnp.int32, (R, C), 1) < c))
-
-    P = plt.load(P_ref, mask=mask2(n, n, N, N), other=0.0)
-    A = plt.load(A_ref, mask=mask2(m, n, M, N), other=0.0)
+    P = plt.load(P_ref, mask=_mask2(n, n, N, N), other=0.0)
+    A = plt.load(A_ref, mask=_mask2(m, n, M, N), other=0.0)
     P = jnp.where(_fin(P), P, 0.0)                     # admm._solve_flat's sanitised P0, A0, q0
     A = jnp.where(_fin(A), A, 0.0)
     if not p_symmetric:
