@@ -4,7 +4,7 @@ spending device time on a kernel.
 
     pip install -e .[kernel-check]         # or `pip install triton` into any env: the wheel
                                            # bundles LLVM and ptxas
-    python experiments/triton_offline.py [--kernels fused_loop,chain] [--n 38] [--m 42]
+    python experiments/triton_offline.py [--kernels fused_loop,scale,chain] [--n 38] [--m 42]
         [--loads 100,200,400] [--timeout 600] [--triton-python PATH] [--out DIR] [--force]
         [--warps 1,2,4] [--matvec symmetric|einsum] [--fused-from OLD_FUSED_PY]
     python experiments/triton_offline.py --first-call ...    # on a GPU host: jax's own compile
@@ -36,6 +36,9 @@ n × m from --n, --m: it compiles on the GPU in seconds, so it calibrates this h
 with the row index dynamic in a loop, so that one row's k loads are emitted once). `factor` and
 `factor_loop` are session 13's factor kernel and one-kernel solve (timed slower than XLA's setup,
 then removed): only with --fused-from a copy that has them, `git show cf4c826:mjx_loco/qp/fused.py`.
+`scale` is the scale kernel as the controller runs it; `scale_k` is session 30's K mode of it (the
+factor's K0 by an in-kernel dot: it spilled ~10 kB a thread and ran the solve 3.6x slower), only
+with --fused-from a copy that has it (docs/bench/h200-s30/K_scale_kernel_K0.patch applied).
 """
 from __future__ import annotations
 
@@ -48,7 +51,7 @@ import subprocess
 import sys
 import time
 
-KERNELS = ("fused_loop", "chain", "matvec", "rowloop", "factor", "factor_loop")
+KERNELS = ("fused_loop", "scale", "scale_k", "chain", "matvec", "rowloop", "factor", "factor_loop")
 # session 13's factor kernel and one-kernel solve, removed in session 14: only from a copy of
 # qp/fused.py that has them (`git show cf4c826:mjx_loco/qp/fused.py`, passed as --fused-from)
 _OLD_KERNELS = {"factor": "factor_call", "factor_loop": "factor_loop_call"}
@@ -189,7 +192,7 @@ def _matvec_call(N, rolled):
 def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    fused = _fused_module(fused_from) if {"fused_loop", *_OLD_KERNELS} & set(kernels) else None
+    fused = _fused_module(fused_from) if {"fused_loop", "scale", "scale_k", *_OLD_KERNELS} & set(kernels) else None
 
     vec_n, vec_m = (B, n), (B, m)
     out = {}
@@ -199,6 +202,18 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
             S, Bt, L, q, xc, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
         out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
                                   (B, 1)], st.pallas_warps, ("fused_loop",))
+    # the scale kernel as the controller's 1 kHz solve runs it (one Ruiz step from the warm start's
+    # scaling, 4 warps); scale_k: session 30's K mode (the factor's K0 made in the kernel), only with
+    # --fused-from a copy that has it (docs/bench/h200-s30/K_scale_kernel_K0.patch applied)
+    if {"scale", "scale_k"} & set(kernels):
+        scale_shapes = [(B, n, n), vec_n, (B, m, n), vec_n, vec_m, (B,)]
+        if "scale" in kernels:
+            fn = lambda P, q, A, d, e, c: fused.scale_call(P, q, A, (d, e, c), 1, True, interpret=False)[:7]  # noqa: E731
+            out["scale"] = (fn, scale_shapes, fused._SCALE_WARPS, ("scale",))
+        if "scale_k" in kernels:
+            fn = lambda P, q, A, d, e, c, lo, hi, r: fused.scale_call(  # noqa: E731
+                P, q, A, (d, e, c), 1, True, interpret=False, k_rows=(lo, hi, r, st))
+            out["scale_k"] = (fn, scale_shapes + [vec_m, vec_m, (B,)], fused._SCALE_WARPS, ("scale_k",))
     # the controller's σ and max_cond, as admm passed them; the kernels' tiles are 16 wide, so
     # their own padding to 16⌈n/16⌉ × 16⌈m/16⌉ happens inside the call
     if _OLD_KERNELS.keys() & set(kernels):
@@ -369,6 +384,9 @@ def main(argv=None):
         if a.fused_from is None or f"def {_OLD_KERNELS[k]}(" not in pathlib.Path(a.fused_from).read_text():
             _bad(f"--kernels {k} needs --fused-from a qp/fused.py with {_OLD_KERNELS[k]} "
                  "(`git show cf4c826:mjx_loco/qp/fused.py`)")
+    if "scale_k" in kernels and (a.fused_from is None or "k_rows=None" not in pathlib.Path(a.fused_from).read_text()):
+        _bad("--kernels scale_k needs --fused-from a qp/fused.py whose scale_call takes k_rows "
+             "(docs/bench/h200-s30/K_scale_kernel_K0.patch applied)")
     # --first-call's child compiles the tree's kernel at its settings' warps and matvec, so these
     # options would be silently ignored there: refuse them rather than report the wrong kernel.
     offline_only = [f for f, on in (("--warps", bool(warps_list)), ("--matvec", a.matvec != "symmetric"),

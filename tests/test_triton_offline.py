@@ -30,8 +30,8 @@ def test_bad_input_is_a_one_line_error_and_overwrites_nothing(tmp_path):
     tool = str(root / "experiments" / "triton_offline.py")
     r = subprocess.run([sys.executable, tool, "--kernels", "lanes"], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
-    assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, chain, matvec, "
-                                "rowloop, factor, factor_loop")
+    assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, scale, scale_k, chain, "
+                                "matvec, rowloop, factor, factor_loop")
     (tmp_path / "triton_offline.json").write_text("{}")
     r = subprocess.run([sys.executable, tool, "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2 and (tmp_path / "triton_offline.json").read_text() == "{}"
@@ -88,3 +88,20 @@ def test_the_removed_factor_kernels_need_an_old_copy_of_fused_py(tmp_path):
         assert r.returncode == 2 and not (tmp_path / "o").exists()
         assert r.stderr.strip() == ("triton_offline: --kernels factor needs --fused-from a qp/fused.py with "
                                     "factor_call (`git show cf4c826:mjx_loco/qp/fused.py`)")
+
+
+def test_the_scale_kernel_and_its_k_mode_need_a_copy_that_has_it(tmp_path):
+    """`scale` lowers the tree's scale kernel (one module, the controller's 4 warps); `scale_k`
+    (session 30's K mode, not committed) needs a --fused-from copy whose scale_call takes k_rows:
+    without one, a one-line error says where, and nothing is written."""
+    mods = triton_offline._lower(triton_offline._specs(["scale"], 38, 42))
+    assert sorted(mods) == ["scale"] and mods["scale"][1] == 4
+    assert "tt.dot" not in mods["scale"][0]          # the committed kernel makes no product of tiles
+    root = pathlib.Path(__file__).resolve().parents[1]
+    tool = str(root / "experiments" / "triton_offline.py")
+    for extra in ([], ["--fused-from", str(root / "mjx_loco" / "qp" / "fused.py")]):
+        r = subprocess.run([sys.executable, tool, "--kernels", "scale_k", "--out", str(tmp_path / "o"), *extra],
+                           capture_output=True, text=True, cwd=root)
+        assert r.returncode == 2 and not (tmp_path / "o").exists()
+        assert r.stderr.strip() == ("triton_offline: --kernels scale_k needs --fused-from a qp/fused.py whose "
+                                    "scale_call takes k_rows (docs/bench/h200-s30/K_scale_kernel_K0.patch applied)")
