@@ -2,6 +2,7 @@
 # session 31, call 1: old (72ff269) / P (P_pad_rows.patch) / V (P + the factor's products by env:
 # MJX_MM_{CHOL,K,BT,S} = highest|x3|reduce) / XLA command-buffer flags on old; bench.qp on P, and
 # on the fastest V variant if it beats P; a trace of it.
+# For a short window: VERSIONS="old P A3" BENCH=0 bash call1_not_run.sh (~110 s: the A/B rounds only).
 source experiments/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version,clocks.sm --format=csv,noheader
 T0=$(date +%s); rm -f /tmp/ab.txt
@@ -18,9 +19,10 @@ run() {
   unset XLA_FLAGS
 }
 for r in 1 2; do
-  for v in old P S3 A3 CR CBoff CBon; do run $v; done
+  for v in ${VERSIONS:-old P S3 A3 CR CBoff CBon}; do run $v; done
   echo "round $r done $(( $(date +%s) - T0 )) s"
 done
+if [ "${BENCH:-1}" = 1 ]; then
 BEST=$(python3 - <<'PY'
 import re, collections
 t = collections.defaultdict(list)
@@ -47,6 +49,7 @@ if [ -n "$BEST" ]; then
   env ${ENVS[$BEST]} timeout 45 python3 experiments/warm_gap.py --batch 16384 --loops pallas --reps 3 \
     --out /tmp/tr.json 2>&1 | grep -E "trace jit_full|us  x" | head -20 | sed "s/^/$BEST /"
   echo "trace done $(( $(date +%s) - T0 )) s"
+fi
 fi
 cp ab/old/fused.py ab/old/admm.py mjx_loco/qp/
 rm -f $OUT/*.partial* $OUT/*/*.partial*
