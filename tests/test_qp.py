@@ -359,10 +359,12 @@ def test_ruiz_matches_the_rewriting_loop(tsid_batch, iters):
             assert np.abs(np.log(np.asarray(got[3]))).max() > 0.5
 
 
-def test_tri_inv_blocked_is_the_inverse():
+@pytest.mark.parametrize("products", ["einsum", "reduce"])
+def test_tri_inv_blocked_is_the_inverse(products):
     """admm.tri_inv_blocked (QPSettings.triangular="blocked"): for sizes that split unevenly and
     hit the leaf size, on Cholesky factors of matrices with cond up to 1e6 (the solver's float32
-    cap), L⁻¹L = I to float32 accuracy, and it agrees with solve_triangular within the same."""
+    cap), L⁻¹L = I to float32 accuracy, and it agrees with solve_triangular within the same.
+    Both ways of forming the recursion's products (QPSettings.factor_products)."""
     import jax
     from mjx_loco.qp.admm import chol_inv_blocked, tri_inv_blocked
 
@@ -373,7 +375,7 @@ def test_tri_inv_blocked_is_the_inverse():
         K = np.einsum("bij,j,bkj->bik", Q, ev, Q) + 1e-12 * np.eye(k)
         L64 = np.linalg.cholesky(K)
         L = jnp.asarray(L64, jnp.float32)
-        X = np.asarray(tri_inv_blocked(L), np.float64)
+        X = np.asarray(tri_inv_blocked(L, products=products), np.float64)
         assert np.allclose(np.triu(X, 1), 0.0)                       # lower triangular
         X_ref = np.linalg.inv(L64)
         X_trsm = np.asarray(jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(jnp.eye(k), L.shape), lower=True))
@@ -385,7 +387,7 @@ def test_tri_inv_blocked_is_the_inverse():
         # chol_inv_blocked (triangular="blocked_chol"): L⁻¹ from K itself, no library Cholesky;
         # measured against the float64 inverse like the library Cholesky + solve_triangular
         Kf = jnp.asarray(K, jnp.float32)
-        X_chol = np.asarray(chol_inv_blocked(Kf), np.float64)
+        X_chol = np.asarray(chol_inv_blocked(Kf, products=products), np.float64)
         L_lib = jnp.linalg.cholesky(Kf)
         X_lib = np.asarray(jax.scipy.linalg.solve_triangular(L_lib, jnp.broadcast_to(jnp.eye(k), L.shape), lower=True))
         e_chol, e_lib = np.abs(X_chol - X_ref).max() / scale, np.abs(X_lib - X_ref).max() / scale
@@ -394,31 +396,33 @@ def test_tri_inv_blocked_is_the_inverse():
         # shift=s factors K + diag(s) (how _factor adds σ, session 28): the same as shifting K
         # first, also with a shift that changes the factor a lot
         s_ = jnp.full(Kf.shape[:-2], 0.5 * float(np.abs(K).max()), jnp.float32)
-        X_sh = np.asarray(chol_inv_blocked(Kf, shift=s_), np.float64)
-        X_k = np.asarray(chol_inv_blocked(Kf + s_[:, None, None] * jnp.eye(k)), np.float64)
+        X_sh = np.asarray(chol_inv_blocked(Kf, shift=s_, products=products), np.float64)
+        X_k = np.asarray(chol_inv_blocked(Kf + s_[:, None, None] * jnp.eye(k), products=products), np.float64)
         assert np.abs(X_sh - X_k).max() <= 1e-5 * np.abs(X_k).max(), k
         assert np.abs(X_sh - X_chol).max() > 0.1 * np.abs(X_chol).max(), k
     # not positive definite: non-finite (the solver's failure flag), never a silent wrong factor
     Kbad = jnp.asarray(np.diag([1.0, 2.0, -1.0] + [1.0] * 9)[None], jnp.float32)
-    assert not np.isfinite(np.asarray(chol_inv_blocked(Kbad))).all()
+    assert not np.isfinite(np.asarray(chol_inv_blocked(Kbad, products=products))).all()
     # ... and admm._factor flags that QP alone, as with the library Cholesky, with finite products
     from mjx_loco.qp import admm
     P = np.stack([np.eye(12), np.diag([1.0, 2.0, -50.0] + [1.0] * 9)]).astype(np.float32)
     A = np.tile(np.eye(12)[:5], (2, 1, 1)).astype(np.float32)
     args = (jnp.asarray(P), jnp.ones((2, 12)), jnp.zeros((2, 12)), jnp.asarray(A), jnp.full((2, 5), 0.1), 1e-6, 1e6)
     for tri in ("trsm", "blocked_chol"):
-        F = admm._factor(*args, triangular=tri)
+        F = admm._factor(*args, triangular=tri, products=products)
         assert np.asarray(F.bad).tolist() == [False, True], tri
         assert all(np.isfinite(np.asarray(a)).all() for a in (F.S, F.Linv, F.Bt, F.b, F.cvec)), tri
 
 
-@pytest.mark.parametrize("triangular", ["blocked", "blocked_chol"])
-def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default, triangular):
+@pytest.mark.parametrize("triangular,products", [("blocked", "einsum"), ("blocked_chol", "einsum"),
+                                                 ("blocked_chol", "reduce")])
+def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default, triangular, products):
     """The whole cold default solve with QPSettings(triangular="blocked" / "blocked_chol") meets
     the accuracy target against OSQP, within 2x of the default (trsm) solve's median error, with
-    no failure flags."""
+    no failure flags; also with the factor's products as multiply + sum (factor_products, the
+    controller's on a GPU)."""
     b, r = tsid_batch
-    blk = solve(*b.as_f32().arrays, QPSettings(triangular=triangular))
+    blk = solve(*b.as_f32().arrays, QPSettings(triangular=triangular, factor_products=products))
     e_blk, e_trsm = ref.rel_err(blk.x, r.x), ref.rel_err(tsid_default.x, r.x)
     assert np.isfinite(np.asarray(blk.x)).all()
     assert np.median(e_blk) <= 1e-3 and np.percentile(e_blk, 99) <= 1e-2
@@ -426,6 +430,8 @@ def test_triangular_blocked_solves_the_same(tsid_batch, tsid_default, triangular
     assert (np.asarray(blk.flags) & FLAGS_FAILED == 0).all()
     with pytest.raises(UsageError, match="QPSettings.triangular='lu'; allowed: trsm, blocked, blocked_chol, auto"):
         QPSettings(triangular="lu").validate()
+    with pytest.raises(UsageError, match="QPSettings.factor_products='tf32'; allowed: einsum, reduce"):
+        QPSettings(factor_products="tf32").validate()
 
 
 def test_bad_settings_and_shapes_raise():

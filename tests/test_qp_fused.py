@@ -379,6 +379,65 @@ def test_scale_kernel_in_the_controllers_solve():
     assert np.isfinite(np.asarray(bad.x)).all()
 
 
+def test_scale_kernel_pad_rows():
+    """pad_rows: Ā comes out with the loop kernel's tile height M, its first m rows those of the
+    plain kernel and the rest zero; the other outputs are unchanged."""
+    (P, q, A), st = _scale_inputs(np.random.default_rng(14), 3, 38, 42)
+    plain = fused.scale_call(P, q, A, st, 1, p_symmetric=True)
+    padded = fused.scale_call(P, q, A, st, 1, p_symmetric=True, pad_rows=True)
+    As = np.asarray(padded[2])
+    assert As.shape == (3, 64, 38)
+    np.testing.assert_array_equal(As[:, :42], np.asarray(plain[2]))
+    assert not As[:, 42:].any() and As[:, :42].any()
+    for k in (0, 1, 3, 4, 5, 6):
+        np.testing.assert_array_equal(np.asarray(padded[k]), np.asarray(plain[k]))
+
+
+def test_controller_solve_hands_the_loop_kernel_padded_products():
+    """With the three kernels (scale, loop, residuals) and the blocked factor (the controller's setting on a GPU) the
+    scale kernel pads Ā's rows, so L⁻¹Āᵀ (n, M) and S (M, M) reach the loop kernel straight from
+    their products, with no pad pass; only L⁻¹ is padded (session 30). The solution is that of
+    the unpadded factor (scale kernel, XLA loop) to float32 rounding."""
+    from mjx_loco.control.tsid import controller_qp_settings
+    arrs, warm = _controller_ms(4)
+    st = dataclasses.replace(controller_qp_settings(), scale="pallas", residuals="pallas", loop="pallas",
+                             triangular="blocked_chol").validate()     # the GPU's ("auto") factor
+    B, n, m = arrs[1].shape[0], arrs[1].shape[1], arrs[3].shape[1]
+    M = fused.padded_sizes(n, m)[1]
+    assert m < M
+    jaxpr = jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs)
+
+    def eqns(jp):
+        for e in jp.eqns:
+            yield e
+            for p in e.params.values():
+                for sub in (p if isinstance(p, (list, tuple)) else [p]):
+                    if hasattr(sub, "jaxpr"):
+                        yield from eqns(getattr(sub.jaxpr, "jaxpr", sub.jaxpr))
+                    elif hasattr(sub, "eqns"):
+                        yield from eqns(sub)
+
+    es = list(eqns(jaxpr.jaxpr))
+    producer = {id(v): e for e in es for v in e.outvars}
+    [loop] = [e for e in es if e.primitive.name == "pallas_call" and "loop" in str(e.params.get("name", ""))
+              + str(e.params.get("name_and_src_info", ""))]
+    S, Bt, Li = loop.invars[:3]
+    assert S.aval.shape == (B, M, M) and Bt.aval.shape == (B, n, M)
+    assert producer[id(S)].primitive.name == "dot_general" and producer[id(Bt)].primitive.name == "dot_general"
+    li = producer[id(Li)]                  # jnp.pad: a jit named "_pad" around lax.pad
+    assert li.primitive.name == "jit" and "pad" in str(li.params.get("name")), li
+    a = solve(*arrs, dataclasses.replace(st, loop="xla").validate(), warm=warm)
+    k = solve(*arrs, st, warm=warm)
+    scale = np.maximum(1.0, np.abs(np.asarray(a.x)).max(-1))
+    assert (np.abs(np.asarray(k.x) - np.asarray(a.x)).max(-1) / scale).max() < 1e-4
+    np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
+    # iters = 0: no loop runs, so nothing is padded (x̃ comes from the factor's unpadded products)
+    st0 = dataclasses.replace(st, iters=0).validate()
+    k0 = solve(*arrs, st0, warm=warm)
+    a0 = solve(*arrs, dataclasses.replace(st0, loop="xla").validate(), warm=warm)
+    np.testing.assert_allclose(np.asarray(k0.x), np.asarray(a0.x), rtol=1e-5, atol=1e-5)
+
+
 def test_scale_kernel_selection_and_errors():
     with pytest.raises(UsageError, match="QPSettings.scale='gpu'; allowed: xla, pallas, auto"):
         QPSettings.warm(scale="gpu").validate()

@@ -71,7 +71,7 @@ class _ArgParser(argparse.ArgumentParser):
 
 
 def _parse(argv):
-    from mjx_loco.qp.admm import MATVECS, TRIANGULAR
+    from mjx_loco.qp.admm import FACTOR_PRODUCTS, MATVECS, TRIANGULAR
     p = _ArgParser(prog="python -m mjx_loco.bench.qp", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--batches", default=None, help="comma-separated batch sizes (default 4096,8192,16384)")
@@ -102,6 +102,9 @@ def _parse(argv):
     p.add_argument("--triangular", default=None, choices=TRIANGULAR,
                    help="QPSettings.triangular for the XLA rows (speed only; default: the settings' own: "
                         "trsm cold, auto = blocked_chol on a GPU warm)")
+    p.add_argument("--factor-products", default=None, choices=FACTOR_PRODUCTS,
+                   help="QPSettings.factor_products for both settings (speed only; default: the settings' own: "
+                        "einsum cold, reduce warm; used by the blocked triangular modes)")
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
@@ -369,8 +372,8 @@ def _main(argv: Sequence[str] | None = None) -> None:
     # (with_backend: the kernel takes no start scaling, so it equilibrates from the identity)
     fused_s = {f"fused-w{w}": dataclasses.replace(warm_s.with_backend("pallas"), pallas_warps=w)
                for w in a.pallas_warps} if "pallas" in a.warm_backends else {}
-    speed = {k: v for k, v in (("matvec", a.matvec), ("unroll", a.unroll), ("triangular", a.triangular))
-             if v is not None}
+    speed = {k: v for k, v in (("matvec", a.matvec), ("unroll", a.unroll), ("triangular", a.triangular),
+                               ("factor_products", a.factor_products)) if v is not None}
     if speed:
         cold_s = dataclasses.replace(cold_s, **speed).validate()
         warm_s = dataclasses.replace(warm_s, **speed).validate()

@@ -741,6 +741,13 @@ def controller_qp_settings(iters: int = 50, **kw):
       (qp/fused.py scale_call, residual_call), one pass over P and A apiece instead of XLA's ~12
       kernels. On an H100 the warm solve's kernels went from 3.54 to 3.07 ms per 16384 QPs
       (BENCHMARKS.md, "The sanitising, the Ruiz step and the residuals as kernels per QP").
+      Since session 32 the scale kernel writes Ā with zero rows up to the loop kernel's tile
+      height when both kernels run, so L⁻¹Āᵀ and S reach the loop kernel without pad passes:
+      3.087 -> 3.006 ms per 16384 QPs on an H100 (BENCHMARKS.md, session 32).
+    - `factor_products="reduce"` (session 32): chol_inv_blocked's products as XLA's multiply + sum
+      fusions instead of batched cuBLAS gemms: 3.03 -> 2.84 ms per 16384 QPs on an H100, three
+      alternations on one machine (BENCHMARKS.md, session 32). No effect off the GPU, where
+      triangular="auto" is trsm.
     With TSIDConfig.single_stance (the env's default since session 9), on an H100 at 4096 envs:
     open chain 0.637 of bare physics with XLA's loop and the blocked inverse, 0.669-0.671 with the
     loop kernel and blocked_chol; closed chain 0.719 with them; 1024 flat closed-chain envs walk
@@ -767,6 +774,7 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("p_symmetric", True)      # build_qp's P is symmetric by construction (session 28)
     kw.setdefault("scale", "auto")          # the sanitising and Ruiz step as one kernel on a GPU (session 29)
     kw.setdefault("residuals", "auto")      # the residuals as one kernel on a GPU (session 29)
+    kw.setdefault("factor_products", "reduce")   # blocked_chol's products as XLA fusions (session 32)
     return QPSettings.warm(iters, **kw)
 
 

@@ -87,6 +87,7 @@ TRIANGULAR = ("trsm", "blocked", "blocked_chol", "auto")   # QPSettings.triangul
 LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
 SCALES = ("xla", "pallas", "auto")         # QPSettings.scale
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
+FACTOR_PRODUCTS = ("einsum", "reduce")        # QPSettings.factor_products
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -160,6 +161,16 @@ class QPSettings:
     # in unrolled scalar code) was removed in session 21: Triton cannot compile it in practical time
     # at the controller's size (BENCHMARKS.md, "The lanes kernels do not compile"; code at 31ea918).
     triangular: str = "trsm"
+    # How the blocked factorisations (triangular="blocked", "blocked_chol") form the products of
+    # their recursion (L21 = K21 X11ᵀ, the Schur complement, X21 = -X22 L21 X11): "einsum" (batched
+    # dots at HIGHEST precision; on an H100, by their sizes in session 29's trace, cuBLAS FFMA gemms
+    # with 32 × 32 tiles for these 19 × 19 and 9 × 10 blocks) or "reduce" (multiply + sum, which
+    # XLA emits as its own fused loops). Same algebra, the sums in another order; speed only. On an
+    # H100, 16384 controller QPs (n 38, m 42), the controller's warm solve took 2.84 against 3.03 ms
+    # streamed with "reduce", three alternations on one machine (session 32, BENCHMARKS.md). The controller sets "reduce"
+    # (control.tsid.controller_qp_settings); the default stays "einsum", the product the blocked
+    # factorisations were first timed with.
+    factor_products: str = "einsum"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
@@ -263,6 +274,8 @@ class QPSettings:
             bad(f"QPSettings.unroll={self.unroll!r}; must be an int >= 1")
         if self.triangular not in TRIANGULAR:
             bad(f"QPSettings.triangular={self.triangular!r}; allowed: {', '.join(TRIANGULAR)}")
+        if self.factor_products not in FACTOR_PRODUCTS:
+            bad(f"QPSettings.factor_products={self.factor_products!r}; allowed: {', '.join(FACTOR_PRODUCTS)}")
         if self.backend not in BACKENDS:
             bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
         if self.loop not in LOOPS:
@@ -430,14 +443,29 @@ class _Factor(struct.PyTreeNode):
     bad: jax.Array    # (B,)       factorisation failed
 
 
-def tri_inv_blocked(L, leaf: int = 8):
+def _abt(a, b, products):
+    """a bᵀ over the last axis (batched): QPSettings.factor_products' "einsum" or "reduce"."""
+    if products == "reduce":
+        return jnp.sum(a[..., :, None, :] * b[..., None, :, :], axis=-1)
+    return jnp.einsum("...ij,...kj->...ik", a, b, precision=HIGHEST)
+
+
+def _abc(a, b, c, products):
+    """a b c (batched), as _abt."""
+    if products == "reduce":
+        t = jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+        return jnp.sum(t[..., :, :, None] * c[..., None, :, :], axis=-2)
+    return jnp.einsum("...ij,...jk,...kl->...il", a, b, c, precision=HIGHEST)
+
+
+def tri_inv_blocked(L, leaf: int = 8, products: str = "einsum"):
     """Inverse of a batch of lower-triangular matrices L (B, k, k), any k, by recursive 2×2
     blocking: [[L11, 0], [L21, L22]]⁻¹ = [[X11, 0], [-X22 L21 X11, X22]] with Xii = Lii⁻¹, down
     to leaves of at most `leaf` rows solved by unrolled forward substitution. Everything above
     the leaves is batched matmuls (HIGHEST precision: TF32 would wreck it), which a GPU runs
     better than a batched triangular solve of tiny systems (2x on an H100: QPSettings.triangular).
     Blocked triangular inversion has the forward-substitution error bound up to a constant
-    (Du Croz & Higham 1992)."""
+    (Du Croz & Higham 1992). products: QPSettings.factor_products."""
     k = L.shape[-1]
     if k <= leaf:
         eye = jnp.eye(k, dtype=L.dtype)
@@ -449,9 +477,9 @@ def tri_inv_blocked(L, leaf: int = 8):
             rows.append(acc / L[..., i, i, None])
         return jnp.stack(rows, axis=-2)
     h = k // 2
-    X11 = tri_inv_blocked(L[..., :h, :h], leaf)
-    X22 = tri_inv_blocked(L[..., h:, h:], leaf)
-    X21 = -jnp.einsum("...ij,...jk,...kl->...il", X22, L[..., h:, :h], X11, precision=HIGHEST)
+    X11 = tri_inv_blocked(L[..., :h, :h], leaf, products)
+    X22 = tri_inv_blocked(L[..., h:, h:], leaf, products)
+    X21 = -_abc(X22, L[..., h:, :h], X11, products)
     top = jnp.concatenate([X11, jnp.zeros(L.shape[:-2] + (h, k - h), L.dtype)], axis=-1)
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
@@ -478,7 +506,7 @@ def _leaf_chol(K):
                       for i in range(k)], axis=-2)
 
 
-def chol_inv_blocked(K, leaf: int = 8, shift=None):
+def chol_inv_blocked(K, leaf: int = 8, shift=None, products: str = "einsum"):
     """L⁻¹ for L = chol(K), K (B, k, k) SPD, without forming L by a library Cholesky: the
     right-looking blocked Cholesky of LAPACK's potrf, [[K11, ·], [K21, K22]] →
     L11 = chol(K11), L21 = K21 L11⁻ᵀ, L22 = chol(K22 − L21 L21ᵀ), run together with
@@ -494,19 +522,21 @@ def chol_inv_blocked(K, leaf: int = 8, shift=None):
 
     shift (B,): factor K + diag(shift) instead. It is added where the recursion reaches the
     diagonal, in the leaves, so K + σI is never written out as a whole matrix (one pass over K
-    of the warm solve saved; _factor's conditioning guard)."""
+    of the warm solve saved; _factor's conditioning guard).
+
+    products: QPSettings.factor_products ("einsum" or "reduce": how the products above are formed)."""
     k = K.shape[-1]
     if k <= leaf:
         if shift is not None:
             K = K + shift[..., None, None] * jnp.eye(k, dtype=K.dtype)
         return tri_inv_blocked(_leaf_chol(K), leaf)
     h = k // 2
-    X11 = chol_inv_blocked(K[..., :h, :h], leaf, shift)
-    L21 = jnp.einsum("...ij,...kj->...ik", K[..., h:, :h], X11, precision=HIGHEST)
+    X11 = chol_inv_blocked(K[..., :h, :h], leaf, shift, products)
+    L21 = _abt(K[..., h:, :h], X11, products)
     # (K22 + σI) - L21 L21ᵀ = Sch + σI: the shift goes down with the Schur complement
-    Sch = K[..., h:, h:] - jnp.einsum("...ij,...kj->...ik", L21, L21, precision=HIGHEST)
-    X22 = chol_inv_blocked(Sch, leaf, shift)
-    X21 = -jnp.einsum("...ij,...jk,...kl->...il", X22, L21, X11, precision=HIGHEST)
+    Sch = K[..., h:, h:] - _abt(L21, L21, products)
+    X22 = chol_inv_blocked(Sch, leaf, shift, products)
+    X21 = -_abc(X22, L21, X11, products)
     top = jnp.concatenate([X11, jnp.zeros(K.shape[:-2] + (h, k - h), K.dtype)], axis=-1)
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
@@ -526,7 +556,7 @@ def _k_matrix(P, A, rho_vec, sigma, max_cond):
     return K0, sig, dK
 
 
-def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
+def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum"):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -541,6 +571,9 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     """
     n = q.shape[-1]
     eye = jnp.eye(n, dtype=q.dtype)
+    if A.shape[-2] > rho_vec.shape[-1]:
+        # Ā's zero rows past m (fused.scale_call's pad_rows): L⁻¹Āᵀ and S come out padded; any ρ
+        rho_vec = jnp.pad(rho_vec, ((0, 0), (0, A.shape[-2] - rho_vec.shape[-1])), constant_values=1.0)
     K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond)
     m = A.shape[-2]
     if triangular == "auto":
@@ -550,7 +583,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
     # vectors, and each trsm costs ~1 s of CPU compile time).
     if triangular == "blocked_chol":
         # L⁻¹ straight from K by XLA's blocked recursion (chol_inv_blocked): no library Cholesky, no L
-        Linv = chol_inv_blocked(K0, shift=sig)
+        Linv = chol_inv_blocked(K0, shift=sig, products=products)
         bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
         Linv = jnp.where(bad[:, None, None], eye / dK[:, None, :], Linv)
     else:
@@ -559,7 +592,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm"):
         L = jnp.where(bad[:, None, None], eye * dK[:, None, :], L)
     if triangular in ("blocked", "blocked_chol"):
         if triangular == "blocked":
-            Linv = tri_inv_blocked(L)
+            Linv = tri_inv_blocked(L, products=products)
         Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
     else:   # one triangular solve for [A^T, I]
         rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
@@ -626,7 +659,8 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
     """_solve_flat's factorisation and ADMM segments (XLA ops, or the loop kernel) on the scaled
     QP. Returns (x̃, z, y, y_prev, ρ after its updates, factor failed)."""
     dtype = qs.dtype
-    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
+    F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
+                settings.factor_products)
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -635,7 +669,8 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             rho = _rho_estimate(F, Ps, qs, As, z, y, rho_vec, rho)
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
-            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular)
+            F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
+                        settings.factor_products)
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):
@@ -701,14 +736,21 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     l = jnp.clip(l, -big, big)
     u = jnp.clip(u, -big, big)
     P0, q0, A0 = P, q, A   # unscaled (sanitised) data for the residuals
+    bounds = [k for k in settings.rho_updates if k < settings.iters]
 
     # --- scaling ---------------------------------------------------------------------
     if _use_pass_kernel(settings, "scale", dtype):
         # the sanitising and _ruiz as one kernel per QP, on the raw inputs (qp/fused.py scale_call);
         # P, q, A above remain for the residuals, where XLA fuses them into the finish's products
         from mjx_loco.qp import fused
+        # Ā with zero rows up to the loop kernel's tile height M when the loop kernel alone reads
+        # the factor's products (no polishing, the residual kernel): then L⁻¹Āᵀ (n, M) and S (M, M)
+        # come out of their gemms in the loop kernel's layout, and loop_call has no pad pass for them.
+        # Not at iters = 0: then no loop runs and _factor_and_iterate's x̃ takes the unpadded products.
+        pad_rows = (settings.iters > 0 and _use_loop_kernel(settings, dtype, bounds)
+                    and _use_pass_kernel(settings, "residuals", dtype) and not settings.polish_rounds)
         Ps, qs, As, D, E, cs, fin_pqa = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
-                                                         settings.p_symmetric)
+                                                         settings.p_symmetric, pad_rows=pad_rows)
     else:
         fin_pqa = (jnp.all(jnp.isfinite(P_in), axis=(-2, -1)) & jnp.all(jnp.isfinite(q_in), -1)
                    & jnp.all(jnp.isfinite(A_in), axis=(-2, -1)))
@@ -741,7 +783,6 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     # near σ, as the TSID force block has).
     xc = jnp.zeros((B, Ps.shape[-1]), dtype) if wx is None else \
         jnp.where(jnp.isfinite(wx), wx, 0.0) / D
-    bounds = [k for k in settings.rho_updates if k < settings.iters]
     phases = [b - a for a, b in zip([0] + bounds, bounds + [settings.iters])]
     segs = []   # (starts with a ρ update?, length); the first segment starts from the initial factor
     for n_it in phases:

@@ -538,7 +538,8 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
 
 def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret=None):
     """`settings.iters` ADMM iterations (with the proximal refresh every `prox_every`, no ρ
-    updates) on flat float32 batches of admm._factor's products: S (B,m,m), Bt = L⁻¹Aᵀ (B,n,m),
+    updates) on flat float32 batches of admm._factor's products: S (B,m,m) or (B,M,M), Bt = L⁻¹Aᵀ
+    (B,n,m) or (B,n,M) (zero past m: a scale kernel's pad_rows, then there is nothing to pad),
     Linv (B,n,n), the scaled q (B,n), the initial proximal centre x_c (B,n), the scaled iterate
     z, y (B,m), rho_vec, ls, us (B,m), σ (B,). Returns (z, y, y_prev, x̃) as admm._solve_flat's
     loop and its x̃ = K⁻¹(Aᵀ(ρ∘z - y) - q_eff) leave them (x̃ scaled, like z and y).
@@ -567,7 +568,7 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
 
     # padded rows (masked in the kernel): free (±big), ρ = 1, S = 0 there, so their z and y
     # stay 0; padded columns: 0
-    args = ((_pad(S, (m, M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
+    args = ((_pad(S, (S.shape[1], M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
             + tuple(a.astype(f32) for a in (qs, xc, z, y, rho_vec, ls, us))
             + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)),))
     interpret, vec, mat, kw = _program_specs(settings.pallas_warps, interpret)
@@ -614,7 +615,7 @@ def _mask2(r, c, R, C):
 
 
 def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref,
-                  *, n, m, iters, has_start, p_symmetric):
+                  *, n, m, iters, has_start, p_symmetric, m_out):
     """admm._solve_flat's sanitising of P, q, A and admm._ruiz (with its start scaling), for one QP.
     Writes P̄ = c·D P D, q̄ = c·D q, Ā = E A D, D, E, and a stats row [c, inputs finite, ...]."""
     from jax.experimental.pallas import triton as plt
@@ -649,7 +650,7 @@ def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, A
 
     D, E, c = _ruiz_tiles(P, A, q, D, E, c, iters, n)
     plt.store(Ps_ref, P * (c * D[:, None] * D[None, :]), mask=mP)
-    plt.store(As_ref, A * (E[:, None] * D[None, :]), mask=mA)
+    plt.store(As_ref, A * (E[:, None] * D[None, :]), mask=_mask2(m_out, n, M, N))   # m_out > m: zero rows
     plt.store(qs_ref, q * (c * D), mask=iN < n)
     plt.store(d_ref, D, mask=iN < n)
     plt.store(e_ref, E, mask=iM < m)
@@ -657,13 +658,14 @@ def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, A
     st_ref[...] = jnp.where(iS == 0, c, jnp.where(iS == 1, fin_in.astype(jnp.float32), 0.0))
 
 
-def scale_call(P, q, A, start, iters, p_symmetric, interpret=None):
+def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=False):
     """The scale kernel on flat float32 batches P (B,n,n), q (B,n), A (B,m,n); `start` None or
     (D0 (B,n), E0 (B,m), c0 (B,)) as admm._ruiz takes it. Returns (P̄, q̄, Ā, D, E, c, finite):
     admm._ruiz's outputs on admm._solve_flat's sanitised P, q, A (non-finite entries set to 0,
     P symmetrised unless `p_symmetric`), and whether P, q, A were all finite. The arrays go in and
     come out unpadded: each program's block is the power-of-2 tile, its rows and columns past the
-    true n, m masked. `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere."""
+    true n, m masked. `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere.
+    pad_rows: Ā comes out (B, M, n), its rows past m zero (M: the loop kernel's tile height)."""
     from jax.experimental import pallas as pl
 
     Bn, n = q.shape
@@ -676,11 +678,11 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None):
         d0, e0, c0 = (jnp.broadcast_to(jnp.asarray(v, f32), s) for v, s in zip(start, ((Bn, n), (Bn, m), (Bn,))))
     interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
     kernel = functools.partial(_scale_kernel, n=n, m=m, iters=int(iters), has_start=start is not None,
-                               p_symmetric=bool(p_symmetric))
+                               p_symmetric=bool(p_symmetric), m_out=M if pad_rows else m)
     Ps, qs, As, D, E, st = pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((Bn, n, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
-                   jax.ShapeDtypeStruct((Bn, m, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
+                   jax.ShapeDtypeStruct((Bn, M if pad_rows else m, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
                    jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
         grid=(Bn,),
         in_specs=[mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)],
