@@ -57,7 +57,10 @@ def main(argv=None):
                         "separates the reduction's rounding from the ADMM's behaviour")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    iters = [int(s) for s in a.iters.split(",")]
+    try:
+        iters = [int(s) for s in a.iters.split(",")]
+    except ValueError:
+        sys.exit(f"--iters {a.iters!r}: must be comma-separated integers >= 1, e.g. 10,25,50")
     if a.pool < 1 or any(k < 1 for k in iters):
         sys.exit(f"--pool {a.pool} / --iters {a.iters}: must be >= 1")
 
