@@ -51,7 +51,7 @@ import subprocess
 import sys
 import time
 
-KERNELS = ("fused_loop", "scale", "scale_k", "chain", "matvec", "rowloop", "factor", "factor_loop")
+KERNELS = ("fused_loop", "scale", "scale_k", "chol_top", "chain", "matvec", "rowloop", "factor", "factor_loop")
 # session 13's factor kernel and one-kernel solve, removed in session 14: only from a copy of
 # qp/fused.py that has them (`git show cf4c826:mjx_loco/qp/fused.py`, passed as --fused-from)
 _OLD_KERNELS = {"factor": "factor_call", "factor_loop": "factor_loop_call"}
@@ -192,7 +192,8 @@ def _matvec_call(N, rolled):
 def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    fused = _fused_module(fused_from) if {"fused_loop", "scale", "scale_k", *_OLD_KERNELS} & set(kernels) else None
+    fused = (_fused_module(fused_from) if {"fused_loop", "scale", "scale_k", "chol_top", *_OLD_KERNELS} & set(kernels)
+             else None)
 
     vec_n, vec_m = (B, n), (B, m)
     out = {}
@@ -214,6 +215,16 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
             fn = lambda P, q, A, d, e, c, lo, hi, r: fused.scale_call(  # noqa: E731
                 P, q, A, (d, e, c), 1, True, interpret=False, k_rows=(lo, hi, r, st))
             out["scale_k"] = (fn, scale_shapes + [vec_m, vec_m, (B,)], fused._SCALE_WARPS, ("scale_k",))
+    # the top level of the blocked Cholesky-inverse (admm._factor with QPSettings.factor_top="pallas"):
+    # kernel A (L21 and the Schur complement), kernel B (X21, the check, the fallback, L⁻¹ and its
+    # copy padded to the loop kernel's tile)
+    if "chol_top" in kernels:
+        h, N = n // 2, fused.padded_sizes(n, m)[0]
+        out["chol_top_a"] = (lambda K, X: fused.chol_top_schur(K, X, interpret=False),  # noqa: E731
+                             [(B, n, n), (B, h, h)], fused._SCALE_WARPS, ("chol_top_a",))
+        out["chol_top_b"] = (lambda X11, L21, X22, d: fused.chol_top_assemble(X11, L21, X22, d, cols=N,  # noqa: E731
+                                                                                interpret=False),
+                             [(B, h, h), (B, n - h, h), (B, n - h, n - h), vec_n], fused._SCALE_WARPS, ("chol_top_b",))
     # the controller's σ and max_cond, as admm passed them; the kernels' tiles are 16 wide, so
     # their own padding to 16⌈n/16⌉ × 16⌈m/16⌉ happens inside the call
     if _OLD_KERNELS.keys() & set(kernels):

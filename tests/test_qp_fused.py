@@ -17,8 +17,8 @@ import pytest
 import jax
 
 from mjx_loco.common import UsageError
-from mjx_loco.qp import (FLAG_BOUNDS_INVERTED, FLAG_NONFINITE_INPUT, FLAG_PRIMAL_INFEASIBLE, FLAGS_FAILED,
-                         QPSettings, QPWarmStart, solve)
+from mjx_loco.qp import (FLAG_BOUNDS_INVERTED, FLAG_FACTOR_FAILED, FLAG_NONFINITE_INPUT, FLAG_PRIMAL_INFEASIBLE,
+                         FLAGS_FAILED, QPSettings, QPWarmStart, solve)
 from mjx_loco.qp import fused
 
 ITERS = 30
@@ -527,3 +527,139 @@ def test_residual_kernel_lowers_to_triton(lower_triton):
 
     n, m, B = 38, 42, 3
     assert lower_triton(one, [(B, n, n), (B, n), (B, m, n), (B, n), (B, m), (B, m), (B, m)]) == [True]
+
+
+# --- QPSettings.factor_top="pallas": blocked_chol's top level as two kernels -------------------
+
+def _spd(rng, B, k, cond=1e4):
+    Q, _ = np.linalg.qr(rng.normal(size=(B, k, k)))
+    return np.einsum("bij,j,bkj->bik", Q, np.logspace(0, -np.log10(cond), k), Q) * 5.0
+
+
+@pytest.mark.parametrize("k", [38, 21])
+def test_chol_top_kernels_are_the_top_level(k):
+    """chol_top_schur + chol_top_assemble on the recursion's halves give chol_inv_blocked's L⁻¹ (as
+    close to the float64 inverse as it is), the copy padded to the loop kernel's tile with zero
+    columns, and, where K is not positive definite, the flag and the fallback diag(1/dK) on that
+    QP alone."""
+    from mjx_loco.qp.admm import chol_inv_blocked
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(21)
+    K64 = _spd(rng, 4, k)
+    K64[3, k - 2, k - 2] = -1.0                 # not positive definite: the last half's pivot fails
+    sig = np.full(4, 1e-3)
+    K, s = jnp.asarray(K64, jnp.float32), jnp.asarray(sig, jnp.float32)
+    dK = jnp.asarray(rng.uniform(0.5, 2.0, (4, k)), jnp.float32)
+    h = k // 2
+    X11 = chol_inv_blocked(K[:, :h, :h], shift=s)
+    L21, Sch = fused.chol_top_schur(K, X11)
+    X22 = chol_inv_blocked(Sch, shift=s)
+    N = fused.padded_sizes(k, k)[0]
+    (Li, Lp), bad = fused.chol_top_assemble(X11, L21, X22, dK, cols=N)
+    Li, Lp, bad = np.asarray(Li, np.float64), np.asarray(Lp), np.asarray(bad)
+    assert bad.tolist() == [False, False, False, True]
+    ref = np.linalg.inv(np.linalg.cholesky(K64[:3] + sig[:3, None, None] * np.eye(k)))
+    xla = np.asarray(chol_inv_blocked(K, shift=s), np.float64)[:3]
+    scale = np.abs(ref).max((-2, -1))
+    e_k = np.abs(Li[:3] - ref).max((-2, -1)) / scale
+    e_x = np.abs(xla - ref).max((-2, -1)) / scale
+    assert (e_k <= 10 * np.maximum(e_x, 1e-6)).all(), (e_k, e_x)
+    assert np.allclose(np.triu(Li[:3], 1), 0.0)
+    np.testing.assert_array_equal(Lp[:, :, :k], Li.astype(np.float32))
+    assert Lp.shape == (4, k, N) and not Lp[:, :, k:].any()
+    np.testing.assert_allclose(Li[3], np.diag(1.0 / np.asarray(dK[3], np.float64)), rtol=1e-6)
+    # without cols: L⁻¹ alone, the same
+    (Li1,), bad1 = fused.chol_top_assemble(X11, L21, X22, dK)
+    np.testing.assert_array_equal(np.asarray(Li1), Li.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(bad1), bad)
+
+
+def test_scale_kernel_writes_rho_times_a():
+    """rho_rows: the scale kernel's diag(ρ)Ā is Ā times the per-row ρ that admm._solve_flat makes
+    from the scaled bounds (equality rows ρ_eq, free rows ρ_min, the rest ρ), bit for bit, with
+    Ā's padded rows zero; its other outputs are those of the plain kernel."""
+    import jax.numpy as jnp
+    from mjx_loco.qp import admm
+
+    rng = np.random.default_rng(15)
+    (P, q, A), st = _scale_inputs(rng, 3, 38, 42)
+    ax = rng.normal(size=(3, 42)).astype(np.float32)
+    l, u = ax - 1.0, ax + 1.0
+    l[:, :7] = u[:, :7] = ax[:, :7]               # equalities
+    l[:, 7:9], u[:, 7:9] = -1e20, 1e20             # free (clipped to ±inf_bound, as _solve_flat does)
+    l[:, 9:12] = -1e20                             # one-sided
+    rho = np.array([0.01, 0.3, 2.0], np.float32)
+    s = QPSettings()
+    out = fused.scale_call(P, q, A, st, 1, p_symmetric=True, pad_rows=True,
+                           rho_rows=(jnp.asarray(l), jnp.asarray(u), jnp.asarray(rho), s.rho_eq_scale, s.rho_min,
+                                     s.inf_bound, admm.RHO_TOL))
+    plain = fused.scale_call(P, q, A, st, 1, p_symmetric=True, pad_rows=True)
+    for a, b in zip(out[:7], plain):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    E, big = out[4], s.inf_bound
+    lo, hi = l <= -big, u >= big
+    ls = jnp.where(lo, -big, jnp.clip(E * l, -big, big))
+    us = jnp.where(hi, big, jnp.clip(E * u, -big, big))
+    free = lo & hi
+    rv = np.asarray(admm._rho_vector(jnp.asarray(rho), (us - ls < admm.RHO_TOL) & ~free, free, s))
+    assert set(np.unique(rv[0]).tolist()) == {float(np.float32(v)) for v in (s.rho_min, 0.01, 0.01 * s.rho_eq_scale)}
+    rA = np.asarray(out[7])
+    assert rA.shape == (3, 64, 38)
+    np.testing.assert_array_equal(rA[:, :42], np.asarray(out[2])[:, :42] * rv[:, :, None])
+    assert not rA[:, 42:].any()
+
+
+def test_controller_solve_with_the_top_kernels():
+    """The controller's GPU program (scale, loop and residual kernels, blocked_chol) with
+    factor_top="pallas": the loop kernel's L⁻¹ is the top-level kernel's padded copy (no pad pass),
+    K's gemm takes the scale kernel's diag(ρ)Ā, and the solution is factor_top="xla"'s to float32
+    rounding, with the same flags, also where a factor fails (P not positive semidefinite)."""
+    from mjx_loco.control.tsid import controller_qp_settings
+    arrs, warm = _controller_ms(4)
+    P = np.array(arrs[0])
+    P[2] = -np.eye(P.shape[-1]) * 1e3                  # K not positive definite: the fallback
+    arrs = (P,) + tuple(arrs[1:])
+    st = dataclasses.replace(controller_qp_settings(), scale="pallas", residuals="pallas", loop="pallas",
+                             triangular="blocked_chol", factor_top="pallas").validate()
+    jaxpr = jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs)
+    text = str(jaxpr)
+    for name in ("mjx_loco_qp_chol_top_a", "mjx_loco_qp_chol_top_b", "mjx_loco_qp_scale", "mjx_loco_qp_loop"):
+        assert name in text, name
+    k = solve(*arrs, st, warm=warm)
+    a = solve(*arrs, dataclasses.replace(st, factor_top="xla").validate(), warm=warm)
+    np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
+    assert np.asarray(k.flags)[2] & FLAG_FACTOR_FAILED
+    for f in (k.x, k.y, k.z):
+        assert np.isfinite(np.asarray(f)).all()
+    ok = [0, 1, 3]
+    scale = np.maximum(1.0, np.abs(np.asarray(a.x)[ok]).max(-1))
+    assert (np.abs(np.asarray(k.x)[ok] - np.asarray(a.x)[ok]).max(-1) / scale).max() < 1e-3
+
+
+def test_top_kernel_selection_and_errors():
+    with pytest.raises(UsageError, match="QPSettings.factor_top='gpu'; allowed: xla, pallas, auto"):
+        QPSettings.warm(factor_top="gpu").validate()
+    with pytest.raises(UsageError, match="factor_top='pallas' is the top level of triangular='blocked_chol'"):
+        QPSettings.warm(factor_top="pallas").validate()          # triangular: trsm
+    arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
+    if jax.default_backend() != "gpu":                  # 'auto' off the GPU is XLA's factor, bit for bit
+        a = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, triangular="blocked_chol", factor_top="auto"))
+        b = solve(*arrs, QPSettings.warm(ITERS, prox_every=10, triangular="blocked_chol"))
+        np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))
+    with jax.enable_x64(True):
+        with pytest.raises(UsageError, match="factor_top='pallas' needs float32"):
+            solve(*(np.asarray(a, np.float64) for a in arrs),
+                  QPSettings.warm(ITERS, triangular="blocked_chol", factor_top="pallas"))
+
+
+def test_chol_top_kernels_lower_to_triton(lower_triton):
+    """As test_loop_kernel_lowers_to_triton, for the two top-level kernels at the closed chain's n 38."""
+    n, h, B = 38, 19, 3
+
+    def one(K, X11, L21, X22, d):
+        Lb, Sb = fused.chol_top_schur(K[None], X11[None], interpret=False)
+        (Li, Lp), bad = fused.chol_top_assemble(X11[None], L21[None], X22[None], d[None], cols=64, interpret=False)
+        return Lb[0], Sb[0], Li[0], Lp[0], bad[0]
+
+    assert lower_triton(one, [(B, n, n), (B, h, h), (B, n - h, h), (B, n - h, n - h), (B, n)]) == [True, True]

@@ -30,8 +30,8 @@ def test_bad_input_is_a_one_line_error_and_overwrites_nothing(tmp_path):
     tool = str(root / "experiments" / "triton_offline.py")
     r = subprocess.run([sys.executable, tool, "--kernels", "lanes"], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
-    assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, scale, scale_k, chain, "
-                                "matvec, rowloop, factor, factor_loop")
+    assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, scale, scale_k, "
+                                "chol_top, chain, matvec, rowloop, factor, factor_loop")
     (tmp_path / "triton_offline.json").write_text("{}")
     r = subprocess.run([sys.executable, tool, "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2 and (tmp_path / "triton_offline.json").read_text() == "{}"

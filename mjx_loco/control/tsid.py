@@ -748,6 +748,14 @@ def controller_qp_settings(iters: int = 50, **kw):
       fusions instead of batched cuBLAS gemms: 3.03 -> 2.84 ms per 16384 QPs on an H100, three
       alternations on one machine (BENCHMARKS.md, session 32). No effect off the GPU, where
       triangular="auto" is trsm.
+    - `factor_top="auto"` (session 33): on a GPU the top level of blocked_chol's recursion runs as
+      two Pallas kernels per QP (qp/fused.py chol_top_schur, chol_top_assemble), with the
+      finiteness check, the fallback and L⁻¹ padded for the loop kernel in the second; and the
+      scale kernel writes diag(ρ)Ā for K's gemm (with the scale and loop kernels, whatever
+      factor_top). On an H100, 16384 QPs: 2.82 -> 2.42 ms streamed (experiments/warm_gap.py,
+      alternated), bench.qp's controller row 5.57M -> 6.45M QPs/s in one call; the closed-chain env
+      at 4096 envs 0.750 -> 0.758 of bare physics with the same closed-loop residuals
+      (BENCHMARKS.md, session 33).
     With TSIDConfig.single_stance (the env's default since session 9), on an H100 at 4096 envs:
     open chain 0.637 of bare physics with XLA's loop and the blocked inverse, 0.669-0.671 with the
     loop kernel and blocked_chol; closed chain 0.719 with them; 1024 flat closed-chain envs walk
@@ -775,6 +783,7 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("scale", "auto")          # the sanitising and Ruiz step as one kernel on a GPU (session 29)
     kw.setdefault("residuals", "auto")      # the residuals as one kernel on a GPU (session 29)
     kw.setdefault("factor_products", "reduce")   # blocked_chol's products as XLA fusions (session 32)
+    kw.setdefault("factor_top", "auto")      # blocked_chol's top level as two kernels on a GPU (session 33)
     return QPSettings.warm(iters, **kw)
 
 

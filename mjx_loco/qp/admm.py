@@ -88,6 +88,7 @@ LOOPS = ("xla", "pallas", "auto")          # QPSettings.loop
 SCALES = ("xla", "pallas", "auto")         # QPSettings.scale
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
 FACTOR_PRODUCTS = ("einsum", "reduce")        # QPSettings.factor_products
+FACTOR_TOPS = ("xla", "pallas", "auto")       # QPSettings.factor_top
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -171,6 +172,17 @@ class QPSettings:
     # (control.tsid.controller_qp_settings); the default stays "einsum", the product the blocked
     # factorisations were first timed with.
     factor_products: str = "einsum"
+    # How triangular="blocked_chol" runs the top level of its recursion (K split in two halves):
+    # "xla" (chol_inv_blocked's products, then L⁻¹'s finiteness check and fallback as XLA ops) or
+    # "pallas" (two kernels per QP with in-register float32 dots: qp/fused.py chol_top_schur and
+    # chol_top_assemble, which also does the check, the fallback and, for the loop kernel, L⁻¹
+    # padded to its tile; interpreted off the GPU). The levels below stay XLA's. "auto": pallas on
+    # a GPU in float32. Same algebra, the sums in another order. On an H100 (session 33, 16384
+    # controller QPs) the warm solve took 2.43 against 2.64 ms streamed with the top level's
+    # products as einsums, and 2.42 against 2.82 for the session's starting code (BENCHMARKS.md).
+    # The controller uses "auto"; the default stays "xla" (the cold default is then one program
+    # everywhere).
+    factor_top: str = "xla"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
@@ -276,6 +288,11 @@ class QPSettings:
             bad(f"QPSettings.triangular={self.triangular!r}; allowed: {', '.join(TRIANGULAR)}")
         if self.factor_products not in FACTOR_PRODUCTS:
             bad(f"QPSettings.factor_products={self.factor_products!r}; allowed: {', '.join(FACTOR_PRODUCTS)}")
+        if self.factor_top not in FACTOR_TOPS:
+            bad(f"QPSettings.factor_top={self.factor_top!r}; allowed: {', '.join(FACTOR_TOPS)}")
+        if self.factor_top == "pallas" and self.triangular != "blocked_chol":
+            bad(f"QPSettings.factor_top='pallas' is the top level of triangular='blocked_chol'; got "
+                f"triangular={self.triangular!r} (use factor_top='auto', which follows triangular='auto')")
         if self.backend not in BACKENDS:
             bad(f"QPSettings.backend={self.backend!r}; allowed: {', '.join(BACKENDS)}")
         if self.loop not in LOOPS:
@@ -441,6 +458,7 @@ class _Factor(struct.PyTreeNode):
     b: jax.Array      # (B, n)     L^-1 q_eff
     sig: jax.Array    # (B,)       the σ in K (settings.sigma, raised by the conditioning guard)
     bad: jax.Array    # (B,)       factorisation failed
+    Lp: Any = None    # (B, n, N)  L⁻¹ with zero columns to the loop kernel's tile N (factor_top), or None
 
 
 def _abt(a, b, products):
@@ -541,11 +559,17 @@ def chol_inv_blocked(K, leaf: int = 8, shift=None, products: str = "einsum"):
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
 
-def _k_matrix(P, A, rho_vec, sigma, max_cond):
+def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None):
     """K0 = P + Aᵀdiag(ρ)A and σ (B,), raised per QP to cap cond(K0 + σI) (see _factor), and
     dK (B,n): √diag(K) (regularised), whose diagonal stands in for L where the factor fails.
-    K = K0 + σI is left to the caller (chol_inv_blocked adds σ in its leaves)."""
-    K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
+    K = K0 + σI is left to the caller (chol_inv_blocked adds σ in its leaves).
+    rhoA: diag(ρ)A if the scale kernel made it (fused.scale_call's rho_rows), else None. Why
+    (session 33): XLA wrote ρ∘A out as its own pass before K's gemm (106 µs per 16384 controller
+    QPs on an H100); the scale kernel has A in registers and writes it for +47 µs."""
+    if rhoA is None:
+        K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
+    else:
+        K0 = P + jnp.einsum("bki,bkj->bij", A, rhoA, precision=HIGHEST)
     kmax = jnp.max(jnp.sum(jnp.abs(K0), axis=-1), axis=-1)
     sig = jnp.maximum(sigma, kmax / max_cond)
     sig = jnp.where(jnp.isfinite(sig), sig, sigma)
@@ -556,7 +580,8 @@ def _k_matrix(P, A, rho_vec, sigma, max_cond):
     return K0, sig, dK
 
 
-def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum"):
+def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum", top="xla",
+            linv_cols=None, rhoA=None):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -568,20 +593,34 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     ‖K‖_∞ / max_cond (a Gershgorin bound on λ_max), which caps cond(K) at max_cond. With the
     proximal term the fixed point is still the QP's solution; only the convergence of flat
     directions slows, and only on QPs that need it.
+
+    top: QPSettings.factor_top, resolved ("xla" or "pallas"; used with triangular "blocked_chol").
+    linv_cols: with top "pallas", also L⁻¹ with zero columns up to this width (_Factor.Lp, the loop
+    kernel's tile). rhoA: diag(ρ)A, from the scale kernel (_k_matrix).
     """
     n = q.shape[-1]
+    Lp = None
     eye = jnp.eye(n, dtype=q.dtype)
     if A.shape[-2] > rho_vec.shape[-1]:
         # Ā's zero rows past m (fused.scale_call's pad_rows): L⁻¹Āᵀ and S come out padded; any ρ
         rho_vec = jnp.pad(rho_vec, ((0, 0), (0, A.shape[-2] - rho_vec.shape[-1])), constant_values=1.0)
-    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond)
+    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA)
     m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
         triangular = "blocked_chol" if on_gpu() else "trsm"
     # Later solves with L become matvecs with L^-1 (cheaper on the GPU than batched trsm of
     # vectors, and each trsm costs ~1 s of CPU compile time).
-    if triangular == "blocked_chol":
+    if triangular == "blocked_chol" and top == "pallas" and n > 8:
+        # the top level as qp/fused.py's two kernels (QPSettings.factor_top), the rest as chol_inv_blocked
+        from mjx_loco.qp import fused
+        h = n // 2
+        X11 = chol_inv_blocked(K0[..., :h, :h], shift=sig, products=products)
+        L21, Sch = fused.chol_top_schur(K0, X11)
+        X22 = chol_inv_blocked(Sch, shift=sig, products=products)
+        Ls, bad = fused.chol_top_assemble(X11, L21, X22, dK, cols=linv_cols)
+        Linv, Lp = Ls[0], (Ls[1] if len(Ls) > 1 else None)
+    elif triangular == "blocked_chol":
         # L⁻¹ straight from K by XLA's blocked recursion (chol_inv_blocked): no library Cholesky, no L
         Linv = chol_inv_blocked(K0, shift=sig, products=products)
         bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
@@ -601,7 +640,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     b = _mv(Linv, q - sig[:, None] * xc)
     S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
     cvec = -_mtv(Bt, b)
-    return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad)
+    return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad, Lp=Lp)
 
 
 def _set_q(F: _Factor, q, xc):
@@ -655,12 +694,20 @@ def _admm_loop(F: _Factor, z, y, rho_vec, l, u, iters, settings, y_prev):
 
 
 def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_eq, is_free, segs, bounds,
-                        settings):
+                        settings, rhoA=None):
     """_solve_flat's factorisation and ADMM segments (XLA ops, or the loop kernel) on the scaled
-    QP. Returns (x̃, z, y, y_prev, ρ after its updates, factor failed)."""
+    QP. Returns (x̃, z, y, y_prev, ρ after its updates, factor failed). rhoA: diag(ρ)Ā from the
+    scale kernel for the first factorisation, or None."""
     dtype = qs.dtype
+    kernel = bool(segs) and _use_loop_kernel(settings, dtype, bounds)
+    top = "pallas" if _use_top_kernel(settings, dtype) else "xla"
+    # with the loop kernel, the top-level kernel also writes L⁻¹ padded to the loop kernel's tile
+    linv_cols = None
+    if kernel and top == "pallas":
+        from mjx_loco.qp import fused
+        linv_cols = fused.padded_sizes(qs.shape[-1], ls.shape[-1])[0]
     F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                settings.factor_products)
+                settings.factor_products, top, linv_cols, rhoA)
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -670,7 +717,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
             F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                        settings.factor_products)
+                        settings.factor_products, top)
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):
@@ -682,13 +729,14 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
         return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
 
     rest = segs[1:]
-    if segs and _use_loop_kernel(settings, dtype, bounds):
+    if kernel:
         # The kernel also makes b = L⁻¹(q - σ x_c) at its start and x̃ at its end (session 28), so
         # F.b, F.cvec and _x_from_w are not computed here: in the warm solve's optimised HLO on an
         # H100 that removed the matvec fusions of b (fused with the factor's fallback select) and
         # of x̃'s two products, 7 matvec fusions down to 4 (BENCHMARKS.md, session 28).
         from mjx_loco.qp import fused
-        z, y, y_prev, xs = fused.loop_call(F.S, F.Bt, F.Linv, qs, xc, z, y, rho_vec, ls, us, F.sig, settings)
+        z, y, y_prev, xs = fused.loop_call(F.S, F.Bt, F.Linv if F.Lp is None else F.Lp, qs, xc, z, y, rho_vec, ls,
+                                           us, F.sig, settings)
         return xs, z, y, y_prev, rho, fbad
     elif segs:
         z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
@@ -738,6 +786,13 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     P0, q0, A0 = P, q, A   # unscaled (sanitised) data for the residuals
     bounds = [k for k in settings.rho_updates if k < settings.iters]
 
+    # the per-QP ρ (the warm start's, if valid; the scale kernel may need it, for diag(ρ)Ā)
+    rho = jnp.full(q.shape[:1], settings.rho, dtype)
+    if wrho is not None:
+        rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
+        rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
+    rhoA = None
+
     # --- scaling ---------------------------------------------------------------------
     if _use_pass_kernel(settings, "scale", dtype):
         # the sanitising and _ruiz as one kernel per QP, on the raw inputs (qp/fused.py scale_call);
@@ -749,8 +804,14 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         # Not at iters = 0: then no loop runs and _factor_and_iterate's x̃ takes the unpadded products.
         pad_rows = (settings.iters > 0 and _use_loop_kernel(settings, dtype, bounds)
                     and _use_pass_kernel(settings, "residuals", dtype) and not settings.polish_rounds)
-        Ps, qs, As, D, E, cs, fin_pqa = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
-                                                         settings.p_symmetric, pad_rows=pad_rows)
+        # With the loop kernel (pad_rows) the kernel also writes diag(ρ)Ā for K's gemm, with the
+        # per-row ρ made as below (_rho_vector on the scaled bounds): one XLA pass fewer (_k_matrix)
+        rho_rows = ((l, u, rho, settings.rho_eq_scale, settings.rho_min, settings.inf_bound, RHO_TOL)
+                    if pad_rows else None)
+        Ps, qs, As, D, E, cs, fin_pqa, *rA = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
+                                                              settings.p_symmetric, pad_rows=pad_rows,
+                                                              rho_rows=rho_rows)
+        rhoA = rA[0] if rA else None
     else:
         fin_pqa = (jnp.all(jnp.isfinite(P_in), axis=(-2, -1)) & jnp.all(jnp.isfinite(q_in), -1)
                    & jnp.all(jnp.isfinite(A_in), axis=(-2, -1)))
@@ -770,10 +831,6 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         z = jnp.where(jnp.isfinite(wz), wz, 0.0) * E
         y = jnp.where(jnp.isfinite(wy), wy, 0.0) * cs[:, None] / E
     z = jnp.clip(z, ls, us)
-    rho = jnp.full((B,), settings.rho, dtype)
-    if wrho is not None:
-        rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
-        rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
 
     # --- ADMM phases separated by ρ updates, segments separated by proximal updates ---
     # OSQP's x-update has σ·x^k on its right-hand side; the condensed loop carries no x, so
@@ -792,7 +849,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     y_prev = y
     rho_vec = _rho_vector(rho, is_eq, is_free, settings)
     xs, z, y, y_prev, rho, fbad = _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec,
-                                                      is_eq, is_free, segs, bounds, settings)
+                                                      is_eq, is_free, segs, bounds, settings, rhoA=rhoA)
     flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
 
     # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) ---
@@ -977,6 +1034,20 @@ def _use_pass_kernel(settings, field, dtype) -> bool:
                              f"use {field}='auto' or 'xla'")
         return True
     return ok and jax.default_backend() == "gpu"     # auto
+
+
+def _use_top_kernel(settings, dtype) -> bool:
+    """QPSettings.factor_top: run blocked_chol's top level as qp/fused.py's kernels?"""
+    if settings.factor_top == "xla":
+        return False
+    ok = jnp.dtype(dtype) == jnp.float32
+    if settings.factor_top == "pallas":
+        if not ok:
+            raise UsageError(f"QPSettings.factor_top='pallas' needs float32; got dtype {jnp.dtype(dtype).name}; "
+                             f"use factor_top='auto' or 'xla'")
+        return True
+    from mjx_loco._compat import on_gpu
+    return ok and on_gpu() and settings.triangular in ("auto", "blocked_chol")     # auto
 
 
 def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:

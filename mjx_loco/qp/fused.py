@@ -614,11 +614,18 @@ def _mask2(r, c, R, C):
             & (jax.lax.broadcasted_iota(jnp.int32, (R, C), 1) < c))
 
 
-def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref,
-                  *, n, m, iters, has_start, p_symmetric, m_out):
+def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=None):
     """admm._solve_flat's sanitising of P, q, A and admm._ruiz (with its start scaling), for one QP.
-    Writes P̄ = c·D P D, q̄ = c·D q, Ā = E A D, D, E, and a stats row [c, inputs finite, ...]."""
+    Writes P̄ = c·D P D, q̄ = c·D q, Ā = E A D, D, E, and a stats row [c, inputs finite, ...].
+    rho_rows (ρ_eq, ρ_min, big, RHO_TOL): also ρ∘Ā, with the per-row ρ that admm._solve_flat makes
+    from the scaled bounds (admm._rho_vector), from l, u (sanitised, clipped) and the QP's ρ."""
     from jax.experimental.pallas import triton as plt
+
+    if rho_rows is None:
+        P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref = refs
+    else:
+        (P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, l_ref, u_ref, r_ref,
+         Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref, Ar_ref) = refs
 
     N, M = q_ref.shape[-1], e0_ref.shape[-1]
     iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
@@ -650,7 +657,21 @@ def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, A
 
     D, E, c = _ruiz_tiles(P, A, q, D, E, c, iters, n)
     plt.store(Ps_ref, P * (c * D[:, None] * D[None, :]), mask=mP)
-    plt.store(As_ref, A * (E[:, None] * D[None, :]), mask=_mask2(m_out, n, M, N))   # m_out > m: zero rows
+    As = A * (E[:, None] * D[None, :])
+    plt.store(As_ref, As, mask=_mask2(m_out, n, M, N))   # m_out > m: zero rows
+    if rho_rows is not None:
+        # admm._solve_flat's ls, us, is_free, is_eq and admm._rho_vector, op for op (same rounding)
+        rho_eq, rho_min, big, tol = rho_rows
+        l = plt.load(l_ref, mask=iM < m, other=-big)
+        u = plt.load(u_ref, mask=iM < m, other=big)
+        lo_inf, hi_inf = l <= -big, u >= big
+        ls = jnp.where(lo_inf, -big, jnp.clip(E * l, -big, big))
+        us = jnp.where(hi_inf, big, jnp.clip(E * u, -big, big))
+        is_free = lo_inf & hi_inf
+        is_eq = (us - ls < tol) & ~is_free
+        rho = jnp.max(r_ref[...])                      # the wrapper broadcasts ρ over the row
+        rv = jnp.where(is_free, rho_min, jnp.where(is_eq, rho_eq * rho, rho))
+        plt.store(Ar_ref, As * rv[:, None], mask=_mask2(m_out, n, M, N))
     plt.store(qs_ref, q * (c * D), mask=iN < n)
     plt.store(d_ref, D, mask=iN < n)
     plt.store(e_ref, E, mask=iM < m)
@@ -658,14 +679,17 @@ def _scale_kernel(P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, A
     st_ref[...] = jnp.where(iS == 0, c, jnp.where(iS == 1, fin_in.astype(jnp.float32), 0.0))
 
 
-def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=False):
+def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=False, rho_rows=None):
     """The scale kernel on flat float32 batches P (B,n,n), q (B,n), A (B,m,n); `start` None or
     (D0 (B,n), E0 (B,m), c0 (B,)) as admm._ruiz takes it. Returns (P̄, q̄, Ā, D, E, c, finite):
     admm._ruiz's outputs on admm._solve_flat's sanitised P, q, A (non-finite entries set to 0,
     P symmetrised unless `p_symmetric`), and whether P, q, A were all finite. The arrays go in and
     come out unpadded: each program's block is the power-of-2 tile, its rows and columns past the
     true n, m masked. `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere.
-    pad_rows: Ā comes out (B, M, n), its rows past m zero (M: the loop kernel's tile height)."""
+    pad_rows: Ā comes out (B, M, n), its rows past m zero (M: the loop kernel's tile height).
+    rho_rows: None, or (l, u, ρ (B,), ρ_eq scale, ρ_min, inf_bound, RHO_TOL) with l, u (B, m) as
+    admm._solve_flat has sanitised and clipped them: then ρ∘Ā (shaped as Ā) is returned last, for
+    K's gemm (admm._k_matrix), with ρ per row as admm._rho_vector makes it."""
     from jax.experimental import pallas as pl
 
     Bn, n = q.shape
@@ -677,21 +701,31 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=Fals
     else:
         d0, e0, c0 = (jnp.broadcast_to(jnp.asarray(v, f32), s) for v, s in zip(start, ((Bn, n), (Bn, m), (Bn,))))
     interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    rows_out = M if pad_rows else m
+    consts, extra_in, extra_specs, extra_out = None, (), [], ()
+    if rho_rows is not None:
+        l, u, rho, rho_eq, rho_min, big, tol = rho_rows
+        consts = (float(rho_eq), float(rho_min), float(big), float(tol))
+        extra_in = (l.astype(f32), u.astype(f32), jnp.broadcast_to(rho.astype(f32)[:, None], (Bn, _NSTAT)))
+        extra_specs = [vec(M), vec(M), vec(_NSTAT)]
+        extra_out = (jax.ShapeDtypeStruct((Bn, rows_out, n), f32),)
     kernel = functools.partial(_scale_kernel, n=n, m=m, iters=int(iters), has_start=start is not None,
-                               p_symmetric=bool(p_symmetric), m_out=M if pad_rows else m)
-    Ps, qs, As, D, E, st = pl.pallas_call(
+                               p_symmetric=bool(p_symmetric), m_out=rows_out, rho_rows=consts)
+    outs = pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((Bn, n, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
-                   jax.ShapeDtypeStruct((Bn, M if pad_rows else m, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
-                   jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
+                   jax.ShapeDtypeStruct((Bn, rows_out, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
+                   jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)) + extra_out,
         grid=(Bn,),
-        in_specs=[mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)],
-        out_specs=(mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)),
+        in_specs=[mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)] + extra_specs,
+        out_specs=(mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)) + ((mat(M, N),) if extra_out else ()),
         interpret=interpret,
         name="mjx_loco_qp_scale",
         **kw,
-    )(P.astype(f32), q.astype(f32), A.astype(f32), d0, e0, jnp.broadcast_to(c0[:, None], (Bn, _NSTAT)))
-    return Ps, qs, As, D, E, st[:, 0], st[:, 1] > 0.5
+    )(P.astype(f32), q.astype(f32), A.astype(f32), d0, e0, jnp.broadcast_to(c0[:, None], (Bn, _NSTAT)), *extra_in)
+    Ps, qs, As, D, E, st = outs[:6]
+    res = (Ps, qs, As, D, E, st[:, 0], st[:, 1] > 0.5)
+    return res + tuple(outs[6:])
 
 
 # ------------------------------------------------------------------------------------------
@@ -761,3 +795,139 @@ def residual_call(P, q, A, x, z, y, v, p_symmetric, interpret=None):
         name="mjx_loco_qp_residuals",
         **kw,
     )(*(a.astype(f32) for a in (P, q, A, x, z, y, v)))
+
+
+# ------------------------------------------------------------------------------------------
+# The top level of admm.chol_inv_blocked as two kernels per QP (QPSettings.factor_top="pallas").
+#
+# Why (session 33): in the controller's warm solve on an H100 (16384 QPs, n 38, m 42; the trace and
+# HLO docs/bench/h100-s33/call5_*), with the top level's products as einsums, that level
+# (K split 19 + 19) ran as four cuBLAS gemms of 19 × 19 blocks (316 µs between them, 32 × 32
+# tiles, memory-bound at a few % of the card's float32 rate), a slice of K21 for them (25), the
+# assembly of L⁻¹ (65), three finiteness reductions over its blocks (90) and the fallback's select
+# (~30): ~0.5 ms. (With session 32's multiply + sum products it had been ~0.05 ms slower still.)
+# Here one program per QP holds the blocks as 32 × 32 tiles and forms the products by in-register
+# dots at IEEE float32 (Triton's TF32 would wreck them, as XLA's would): kernel A makes
+# L21ᵀ = X11 K12 and the Schur complement K22 − L21 L21ᵀ; XLA's recursion then factors that (X22);
+# kernel B makes X21 = −X22 L21 X11, checks every block for non-finite entries, applies the
+# fallback and writes L⁻¹, plus a copy padded to the loop kernel's tile (so loop_call has no pad
+# pass; masking the loop kernel's L⁻¹ columns instead cost it ~90 µs of unaligned loads).
+# Prediction before timing (METHOD.md): −0.3 ms (±0.15) of the 2.65 ms warm solve. Measured
+# (session 33, H100, experiments/warm_gap.py streamed, alternated in one call): 2.43 against
+# 2.64 ms for the top level as einsums, −0.21; the kernels took 94 (A) and 160 µs (B, with the
+# padded copy) in the trace. Against the session's starting code, 2.82 -> 2.42 ms with diag(ρ)Ā.
+
+def _dot(a, b):
+    """In a kernel: a b at IEEE float32."""
+    return jax.lax.dot_general(a, b, (((1,), (0,)), ((), ())), precision=(HIGHEST, HIGHEST),
+                               preferred_element_type=jnp.float32)
+
+
+def _top_schur_kernel(K_ref, X11_ref, L21_ref, S_ref, *, k, h, T):
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    r = k - h
+    # K is symmetric, so L21ᵀ = X11 K12 (K12 = K21ᵀ, loaded as it lies): no transposed operand for
+    # the first dot. Written as L21 = K21 X11ᵀ and K22 − L21 L21ᵀ with two transposed operands,
+    # ptxas gave this kernel 164 registers a thread at 4 warps, against 40 in this form
+    # (experiments/triton_offline.py --kernels chol_top), and it took 333 against 94 µs per 16384 QPs
+    # on an H100 (session 33).
+    X11 = plt.load(X11_ref, mask=_mask2(h, h, T, T), other=0.0)
+    K12 = plt.load(K_ref.at[pl.ds(0, T), pl.ds(h, T)], mask=_mask2(h, r, T, T), other=0.0)
+    U = _dot(X11, K12)                           # (h, r) = L21ᵀ = L11⁻¹ K12
+    UtU = jax.lax.dot_general(U, U, (((0,), (0,)), ((), ())), precision=(HIGHEST, HIGHEST),
+                              preferred_element_type=jnp.float32)
+    K22 = plt.load(K_ref.at[pl.ds(h, T), pl.ds(h, T)], mask=_mask2(r, r, T, T), other=0.0)
+    Sch = K22 - UtU
+    L21 = U.T
+    plt.store(L21_ref, L21, mask=_mask2(r, h, T, T))
+    plt.store(S_ref, Sch, mask=_mask2(r, r, T, T))
+
+
+def _top_assemble_kernel(X11_ref, L21_ref, X22_ref, dK_ref, *out_refs, k, h, T, cols):
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    r = k - h
+    Li_ref, st_ref = out_refs[0], out_refs[-1]
+    X11 = plt.load(X11_ref, mask=_mask2(h, h, T, T), other=0.0)
+    L21 = plt.load(L21_ref, mask=_mask2(r, h, T, T), other=0.0)
+    X22 = plt.load(X22_ref, mask=_mask2(r, r, T, T), other=0.0)
+    X21 = -_dot(_dot(X22, L21), X11)
+    ok = _allf(_fin(X11)) * _allf(_fin(X21)) * _allf(_fin(X22))     # 1.0 iff every entry finite
+    bad = ok < 0.5
+    iT = jax.lax.broadcasted_iota(jnp.int32, (T,), 0)
+    eye = jax.lax.broadcasted_iota(jnp.int32, (T, T), 0) == jax.lax.broadcasted_iota(jnp.int32, (T, T), 1)
+    d1 = plt.load(dK_ref.at[pl.ds(0, T)], mask=iT < h, other=1.0)
+    d2 = plt.load(dK_ref.at[pl.ds(h, T)], mask=iT < r, other=1.0)
+    zero = jnp.zeros((T, T), jnp.float32)
+    # the fallback diag(1 / dK) (admm._factor), block by block
+    blocks = ((0, 0, h, h, jnp.where(bad, jnp.where(eye, 1.0 / d1[None, :], 0.0), X11)),
+              (0, h, h, r, zero),
+              (h, 0, r, h, jnp.where(bad, 0.0, X21)),
+              (h, h, r, r, jnp.where(bad, jnp.where(eye, 1.0 / d2[None, :], 0.0), X22)))
+    for ref in out_refs[:-1]:
+        for r0, c0, nr, nc, v in blocks:
+            plt.store(ref.at[pl.ds(r0, T), pl.ds(c0, T)], v, mask=_mask2(nr, nc, T, T))
+    if len(out_refs) == 3:                       # the padded copy: zero columns k .. cols - 1
+        Lp_ref = out_refs[1]
+        c_loc = jax.lax.broadcasted_iota(jnp.int32, (T, T), 1)
+        for c0 in range(cols - T, k - T, -T):    # tiles ending at cols, the block's edge
+            for r0, nr in ((0, h), (h, r)):
+                plt.store(Lp_ref.at[pl.ds(r0, T), pl.ds(c0, T)], zero,
+                          mask=_mask2(nr, T, T, T) & (c_loc + c0 >= k))
+    iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
+    st_ref[...] = jnp.where(iS == 0, bad.astype(jnp.float32), 0.0)
+
+
+def chol_top_schur(K, X11, interpret=None):
+    """Kernel A of the top level: (L21, K22 − L21 L21ᵀ) from K (B, k, k) and X11 = chol(K11)⁻¹
+    (B, h, h), h = k // 2."""
+    from jax.experimental import pallas as pl
+
+    Bn, k = K.shape[0], K.shape[-1]
+    h = k // 2
+    T, KT = _pow2(max(h, k - h)), _pow2(k)
+    f32 = jnp.float32
+    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    kernel = functools.partial(_top_schur_kernel, k=k, h=h, T=T)
+    return pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, k - h, h), f32), jax.ShapeDtypeStruct((Bn, k - h, k - h), f32)),
+        grid=(Bn,),
+        in_specs=[mat(KT, KT), mat(T, T)],
+        out_specs=(mat(T, T), mat(T, T)),
+        interpret=interpret,
+        name="mjx_loco_qp_chol_top_a",
+        **kw,
+    )(K.astype(f32), X11.astype(f32))
+
+
+def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None):
+    """Kernel B of the top level: L⁻¹ (B, k, k) = [[X11, 0], [−X22 L21 X11, X22]], or diag(1/dK)
+    where any entry is non-finite, and that flag (B,) bool. cols (> k): also L⁻¹ with zero columns
+    up to `cols` (the loop kernel's tile), returned second."""
+    from jax.experimental import pallas as pl
+
+    Bn, h = X11.shape[0], X11.shape[-1]
+    r = X22.shape[-1]
+    k = h + r
+    T, KT = _pow2(max(h, r)), _pow2(k)
+    f32 = jnp.float32
+    padded = cols is not None and cols > k
+    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    kernel = functools.partial(_top_assemble_kernel, k=k, h=h, T=T, cols=int(cols or k))
+    shapes = [jax.ShapeDtypeStruct((Bn, k, k), f32)] + ([jax.ShapeDtypeStruct((Bn, k, cols), f32)] if padded else [])
+    specs = [mat(KT, KT)] + ([mat(KT, _pow2(cols))] if padded else [])
+    outs = pl.pallas_call(
+        kernel,
+        out_shape=tuple(shapes) + (jax.ShapeDtypeStruct((Bn, _NSTAT), f32),),
+        grid=(Bn,),
+        in_specs=[mat(T, T), mat(T, T), mat(T, T), vec(KT)],
+        out_specs=tuple(specs) + (vec(_NSTAT),),
+        interpret=interpret,
+        name="mjx_loco_qp_chol_top_b",
+        **kw,
+    )(X11.astype(f32), L21.astype(f32), X22.astype(f32), dK.astype(f32))
+    return outs[:-1], outs[-1][:, 0] > 0.5
