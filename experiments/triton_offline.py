@@ -36,6 +36,7 @@ n × m from --n, --m: it compiles on the GPU in seconds, so it calibrates this h
 with the row index dynamic in a loop, so that one row's k loads are emitted once). `factor` and
 `factor_loop` are session 13's factor kernel and one-kernel solve (timed slower than XLA's setup,
 then removed): only with --fused-from a copy that has them, `git show cf4c826:mjx_loco/qp/fused.py`.
+`factor_gemms`: QPSettings.factor_gemms' K0 and Gram kernels (k_call, gram_call), IEEE and 3xTF32.
 `scale` is the scale kernel as the controller runs it; `scale_k` is session 30's K mode of it (the
 factor's K0 by an in-kernel dot: it spilled ~10 kB a thread and ran the solve 3.6x slower), only
 with --fused-from a copy that has it (docs/bench/h200-s30/K_scale_kernel_K0.patch applied).
@@ -51,7 +52,7 @@ import subprocess
 import sys
 import time
 
-KERNELS = ("fused_loop", "scale", "scale_k", "chol_top", "chain", "matvec", "rowloop", "factor", "factor_loop")
+KERNELS = ("fused_loop", "scale", "scale_k", "chol_top", "factor_gemms", "chain", "matvec", "rowloop", "factor", "factor_loop")
 # session 13's factor kernel and one-kernel solve, removed in session 14: only from a copy of
 # qp/fused.py that has them (`git show cf4c826:mjx_loco/qp/fused.py`, passed as --fused-from)
 _OLD_KERNELS = {"factor": "factor_call", "factor_loop": "factor_loop_call"}
@@ -69,7 +70,8 @@ t = time.time()
 k = triton.compile(path, target=GPUTarget("cuda", 90, 32), options=dict(num_warps=warps, num_stages=1))
 res = {"triton_s": round(time.time() - t, 2)}
 ptx = k.asm["ptx"]
-res.update(ptx_lines=ptx.count("\n"), ld_global=ptx.count("ld.global"), fma=ptx.count("fma.rn"))
+res.update(ptx_lines=ptx.count("\n"), ld_global=ptx.count("ld.global"), fma=ptx.count("fma.rn"),
+           wgmma=ptx.count("wgmma.mma_async"))
 bindir = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin")
 ptxas = next((os.path.join(bindir, b) for b in ("ptxas-blackwell", "ptxas") if os.path.exists(os.path.join(bindir, b))), None)
 if ptxas:
@@ -192,7 +194,7 @@ def _matvec_call(N, rolled):
 def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    fused = (_fused_module(fused_from) if {"fused_loop", "scale", "scale_k", "chol_top", *_OLD_KERNELS} & set(kernels)
+    fused = (_fused_module(fused_from) if {"fused_loop", "scale", "scale_k", "chol_top", "factor_gemms", *_OLD_KERNELS} & set(kernels)
              else None)
 
     vec_n, vec_m = (B, n), (B, m)
@@ -225,6 +227,17 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
         out["chol_top_b"] = (lambda X11, L21, X22, d: fused.chol_top_assemble(X11, L21, X22, d, cols=N,  # noqa: E731
                                                                                 interpret=False),
                              [(B, h, h), (B, n - h, h), (B, n - h, n - h), vec_n], fused._SCALE_WARPS, ("chol_top_b",))
+    # QPSettings.factor_gemms' kernels (session 34): K0 with the guard (k_call) and L⁻¹Āᵀ with S
+    # (gram_call), on Ā padded to the loop kernel's tile height and the padded L⁻¹, each precision
+    if "factor_gemms" in kernels:
+        N, M = fused.padded_sizes(n, m)
+        for prec in fused.GEMM_PRECISIONS:
+            out[f"k_{prec}"] = (lambda P, A, r, prec=prec: fused.k_call(P, A, r, 1e-6, 1e6, precision=prec,  # noqa: E731
+                                                                         interpret=False),
+                                [(B, n, n), (B, M, n), (B, M)], fused._K_WARPS[prec], (f"k_{prec}",))
+            out[f"gram_{prec}"] = (lambda L, A, prec=prec: fused.gram_call(L, A, precision=prec,  # noqa: E731
+                                                                            interpret=False),
+                                   [(B, n, N), (B, M, n)], fused._GRAM_WARPS[prec], (f"gram_{prec}",))
     # the controller's σ and max_cond, as admm passed them; the kernels' tiles are 16 wide, so
     # their own padding to 16⌈n/16⌉ × 16⌈m/16⌉ happens inside the call
     if _OLD_KERNELS.keys() & set(kernels):

@@ -29,6 +29,7 @@ import dataclasses
 import glob
 import json
 import os
+import re
 import sys
 import tempfile
 import time
@@ -44,16 +45,33 @@ from mjx_loco.bench.qp import _time_solve, _time_stream  # noqa: E402
 from mjx_loco.qp import QPWarmStart, admm, solve  # noqa: E402
 
 
-def controller_settings(loop: str, passes: str | None = None):
+def controller_settings(loop: str, passes: str | None = None, variant: str | None = None):
     """The controller's per-ms settings (control.tsid.controller_qp_settings) with `loop` and, if
-    given, `passes` = "S:R" (QPSettings.scale S, QPSettings.residuals R) or "S" (both S)."""
+    given, `passes` = "S:R" (QPSettings.scale S, QPSettings.residuals R) or "S" (both S), and
+    `variant` = "field=value+field=value" (QPSettings string fields, e.g. factor_gemms=pallas)."""
     from mjx_loco.control.tsid import controller_qp_settings
     s = controller_qp_settings()
     kw = {}
     if passes is not None:
         sc, _, rs = passes.partition(":")
         kw = dict(scale=sc, residuals=rs or sc)
+    kw.update(parse_variant(variant))
     return dataclasses.replace(s, loop=loop, **kw).validate()
+
+
+def parse_variant(variant: str | None) -> dict:
+    """--variants' "field=value+field=value" as QPSettings keywords (string fields only)."""
+    if not variant:
+        return {}
+    fields = {f.name: f for f in dataclasses.fields(admm.QPSettings)}
+    kw = {}
+    for item in variant.split("+"):
+        k, eq, v = item.partition("=")
+        if not eq or k not in fields or not isinstance(getattr(admm.QPSettings(), k), str):
+            raise SystemExit(f"--variants: {item!r} is not field=value with a string field of QPSettings "
+                             f"(e.g. factor_gemms=pallas)")
+        kw[k] = v
+    return kw
 
 
 def trace_summary(fn, args, calls, top=25):
@@ -119,6 +137,9 @@ def main(argv=None):
     ap.add_argument("--passes", default=None,
                     help="comma-separated S:R pairs, QPSettings.scale S and .residuals R (or S alone for both; "
                          "default: the controller's); rows are then named loop/S:R")
+    ap.add_argument("--variants", default=None,
+                    help="comma-separated variants of the controller's settings, each field=value[+field=value] "
+                         "(e.g. factor_gemms=xla,factor_gemms=pallas_x3); rows are then named loop/variant")
     ap.add_argument("--alternate", type=int, default=0,
                     help="then K rounds of streamed timings that take the rows in turn (one compile per "
                          "row: an A/B inside one process)")
@@ -145,9 +166,15 @@ def main(argv=None):
         for v in ps.split(":"):
             if v not in admm.SCALES or ps.count(":") > 1:
                 raise SystemExit(f"--passes: {ps!r} is not S or S:R with S, R in {', '.join(admm.SCALES)}")
+    variants = None if a.variants is None else [v.strip() for v in a.variants.split(",") if v.strip()]
+    for v in variants or []:
+        try:
+            controller_settings("xla", None, v)
+        except admm.UsageError as e:
+            raise SystemExit(f"--variants: {v!r}: {e}") from None
     if a.alternate < 0:
         raise SystemExit(f"--alternate {a.alternate} must be >= 0")
-    configs = [(lp, ps) for lp in loops for ps in (passes or [None])]
+    configs = [(lp, ps, v) for lp in loops for ps in (passes or [None]) for v in (variants or [None])]
     B = a.batch
     P, q, A, lo, hi = random_qps(B, a.n, a.m)
     prev = jax.block_until_ready(solve(P, q, A, lo, hi, admm.QPSettings.warm(50)))
@@ -162,9 +189,10 @@ def main(argv=None):
                 json.dump(out, f, indent=1)
 
     streams = {}
-    for lp, ps in configs:
-        s = controller_settings(lp, ps)
+    for lp, ps, v in configs:
+        s = controller_settings(lp, ps, v)
         key = lp if ps is None else f"{lp}/{s.scale}:{s.residuals}"
+        key = key if v is None else f"{key}/{v}"
 
         def bench_fn(P, q, A, l, u, wx, wz, wy, wrho, wd, we, wc, s=s):   # bench.qp's warm_with
             return solve(P, q, A, l, u, s, warm=QPWarmStart(x=wx, z=wz, y=wy, rho=wrho, scale_d=wd,
@@ -186,7 +214,7 @@ def main(argv=None):
         save()
         if a.hlo and "jit_full" in ways:
             os.makedirs(a.hlo, exist_ok=True)
-            with open(os.path.join(a.hlo, f"jit_full_{key.replace('/', '_').replace(':', '_')}.hlo.txt"), "w") as f:
+            with open(os.path.join(a.hlo, f"jit_full_{re.sub(r'[^A-Za-z0-9._-]', '_', key)}.hlo.txt"), "w") as f:
                 f.write(fns["jit_full"].lower(*wargs).compile().as_text())
         if not a.no_trace:
             for name in ("jit_full", "jit_x"):

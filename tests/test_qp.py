@@ -597,3 +597,13 @@ def test_warm_gap_probe_runs(tmp_path):
     assert all(len(v) == 2 and min(v) > 0 for v in res["alternate"].values())
     with pytest.raises(SystemExit, match="--passes: 'gpu' is not S or S:R"):
         warm_gap.main(["--passes", "gpu"])
+    # session 34's A/B form: rows per variant of the controller's settings, in one process
+    warm_gap.main(["--batch", "4", "--n", "10", "--m", "12", "--reps", "1", "--loops", "xla", "--variants",
+                   "factor_gemms=xla,factor_gemms=pallas+factor_top=xla", "--ways", "stream", "--no-trace",
+                   "--alternate", "1", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert set(res["alternate"]) == {"xla/factor_gemms=xla", "xla/factor_gemms=pallas+factor_top=xla"}
+    with pytest.raises(SystemExit, match="--variants: 'factor_gemms=gpu': QPSettings.factor_gemms='gpu'; allowed"):
+        warm_gap.main(["--variants", "factor_gemms=gpu"])
+    with pytest.raises(SystemExit, match="--variants: 'iters=3' is not field=value with a string field"):
+        warm_gap.main(["--variants", "iters=3"])

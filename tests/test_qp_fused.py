@@ -610,18 +610,25 @@ def test_scale_kernel_writes_rho_times_a():
     assert not rA[:, 42:].any()
 
 
+def _gpu_program_ms():
+    """_controller_ms(4) with QP 2's P = −1e3 I (K not positive definite: the factor's fallback),
+    and the controller's GPU program forced on (scale, loop, residual and top-level kernels,
+    blocked_chol), interpreted here."""
+    from mjx_loco.control.tsid import controller_qp_settings
+    arrs, warm = _controller_ms(4)
+    P = np.array(arrs[0])
+    P[2] = -np.eye(P.shape[-1]) * 1e3
+    st = dataclasses.replace(controller_qp_settings(), scale="pallas", residuals="pallas", loop="pallas",
+                             triangular="blocked_chol", factor_top="pallas").validate()
+    return (P,) + tuple(arrs[1:]), warm, st
+
+
 def test_controller_solve_with_the_top_kernels():
     """The controller's GPU program (scale, loop and residual kernels, blocked_chol) with
     factor_top="pallas": the loop kernel's L⁻¹ is the top-level kernel's padded copy (no pad pass),
     K's gemm takes the scale kernel's diag(ρ)Ā, and the solution is factor_top="xla"'s to float32
     rounding, with the same flags, also where a factor fails (P not positive semidefinite)."""
-    from mjx_loco.control.tsid import controller_qp_settings
-    arrs, warm = _controller_ms(4)
-    P = np.array(arrs[0])
-    P[2] = -np.eye(P.shape[-1]) * 1e3                  # K not positive definite: the fallback
-    arrs = (P,) + tuple(arrs[1:])
-    st = dataclasses.replace(controller_qp_settings(), scale="pallas", residuals="pallas", loop="pallas",
-                             triangular="blocked_chol", factor_top="pallas").validate()
+    arrs, warm, st = _gpu_program_ms()
     jaxpr = jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs)
     text = str(jaxpr)
     for name in ("mjx_loco_qp_chol_top_a", "mjx_loco_qp_chol_top_b", "mjx_loco_qp_scale", "mjx_loco_qp_loop"):
@@ -663,3 +670,116 @@ def test_chol_top_kernels_lower_to_triton(lower_triton):
         return Lb[0], Sb[0], Li[0], Lp[0], bad[0]
 
     assert lower_triton(one, [(B, n, n), (B, h, h), (B, n - h, h), (B, n - h, n - h), (B, n)]) == [True, True]
+
+
+# --- QPSettings.factor_gemms: K0, L⁻¹Āᵀ and S as per-QP kernels --------------------------------
+
+def test_tf32_split_is_the_3xtf32_operand_split():
+    """fused._tf32_split: hi keeps 10 mantissa bits (rounded to nearest), lo is the rest rounded the
+    same way, so hi + lo is a to ~2⁻²² relative; a 3xTF32 product from them is as close to the
+    float64 product as float32's (within 2×) and >100 times closer than hi·hi alone (plain TF32,
+    what wrecks the QP)."""
+    import jax.numpy as jnp
+    rng = np.random.default_rng(3)
+    a = (rng.normal(size=(64, 64)) * np.exp(rng.normal(size=(64, 64)) * 3)).astype(np.float32)
+    hi, lo = (np.asarray(v) for v in fused._tf32_split(jnp.asarray(a)))
+    assert not (hi.view(np.uint32) & 0x1FFF).any() and not (lo.view(np.uint32) & 0x1FFF).any()
+    assert np.abs(hi - a).max() <= np.abs(a).max() * 2.0 ** -11
+    assert (np.abs(hi.astype(np.float64) + lo - a) <= np.abs(a) * 2.0 ** -21).all()
+    b = rng.normal(size=(64, 64)).astype(np.float32)
+    ref = a.astype(np.float64) @ b.astype(np.float64)
+    x3 = np.asarray(fused._dot_p(jnp.asarray(a), jnp.asarray(b), 1, 0, "x3", emulate=True), np.float64)
+    bh = np.asarray(fused._tf32_split(jnp.asarray(b))[0], np.float64)
+    tf32 = hi.astype(np.float64) @ bh
+    f32 = np.asarray(fused._dot_p(jnp.asarray(a), jnp.asarray(b), 1, 0, "ieee", emulate=True), np.float64)
+    err = lambda v: np.abs(v - ref).max() / np.abs(ref).max()     # noqa: E731
+    assert err(x3) < 2 * err(f32) and 100 * err(x3) < err(tf32), (err(x3), err(f32), err(tf32))
+
+
+@pytest.mark.parametrize("precision,tol", [("ieee", 1e-6), ("x3", 1e-5)])
+def test_k_and_gram_kernels_are_the_factors_products(precision, tol):
+    """k_call gives admm._k_matrix's K0, σ and dK, and gram_call the einsums' L⁻¹Āᵀ and S, to float32
+    rounding (3xTF32: to its rounding), on Ā with zero rows past m (the scale kernel's pad_rows),
+    from L⁻¹ or its copy padded with zero columns; a QP whose K0 is large has its σ raised by the
+    guard in both."""
+    import jax.numpy as jnp
+    from mjx_loco.qp import admm
+    rng = np.random.default_rng(34)
+    B, n, m, M = 4, 38, 42, 64
+    A = np.zeros((B, M, n), np.float32)
+    A[:, :m] = rng.normal(size=(B, m, n))
+    P = rng.normal(size=(B, n, n))
+    P = (P @ np.swapaxes(P, 1, 2)).astype(np.float32)
+    P[0] *= 1e-5                                  # ‖K0‖∞ / max_cond < σ: σ stays
+    A[0] *= 1e-3
+    P[1] *= 1e6                                   # ‖K0‖∞ / max_cond > σ: the guard raises σ
+    rho = rng.uniform(0.01, 10.0, (B, M)).astype(np.float32)
+    rho[:, m:] = 1.0
+    K_r, s_r, d_r = admm._k_matrix(jnp.asarray(P), jnp.asarray(A), jnp.asarray(rho), 1e-6, 1e6)
+    K, s, d = fused.k_call(P, A, rho, 1e-6, 1e6, precision=precision)
+    assert float(s_r[1]) > 1e-3 and float(s_r[0]) == pytest.approx(1e-6)
+    for a, b in ((K, K_r), (s, s_r), (d, d_r)):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        assert a.shape == b.shape
+        assert (np.abs(a - b).max(axis=tuple(range(1, a.ndim))) <= tol * np.abs(b).max(axis=tuple(range(1, a.ndim)))).all()
+    L = np.tril(rng.normal(size=(B, n, n))).astype(np.float32)
+    Bt_r = np.einsum("bij,bkj->bik", L.astype(np.float64), A)
+    S_r = np.einsum("bki,bkj->bij", Bt_r, Bt_r)
+    for Lin in (L, np.pad(L, ((0, 0), (0, 0), (0, 64 - n)))):
+        Bt, S = fused.gram_call(Lin, A, precision=precision)
+        assert Bt.shape == (B, n, M) and S.shape == (B, M, M)
+        for a, b in ((Bt, Bt_r), (S, S_r)):
+            a = np.asarray(a, np.float64)
+            assert (np.abs(a - b).max((-2, -1)) <= tol * np.abs(b).max((-2, -1))).all()
+        assert not np.asarray(Bt)[:, :, m:].any() and not np.asarray(S)[:, m:].any()
+
+
+def test_controller_solve_with_the_gemm_kernels():
+    """The controller's GPU program (scale, loop, residual and top-level kernels) with
+    factor_gemms: K0 and L⁻¹Āᵀ with S come from the two kernels, and the solution is
+    factor_gemms="xla"'s to float32 rounding (3xTF32: to its rounding), with the same flags, also
+    where a factor fails."""
+    arrs, warm, base = _gpu_program_ms()
+    a = solve(*arrs, base, warm=warm)
+    ok = [0, 1, 3]
+    scale = np.maximum(1.0, np.abs(np.asarray(a.x)[ok]).max(-1))
+    for gemms, tol in (("pallas", 1e-4), ("pallas_x3", 1e-3)):
+        st = dataclasses.replace(base, factor_gemms=gemms).validate()
+        text = str(jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs))
+        for name in ("mjx_loco_qp_k", "mjx_loco_qp_gram", "mjx_loco_qp_chol_top_b", "mjx_loco_qp_loop"):
+            assert name in text, (gemms, name)
+        k = solve(*arrs, st, warm=warm)
+        np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
+        assert np.asarray(k.flags)[2] & FLAG_FACTOR_FAILED
+        for f in (k.x, k.y, k.z):
+            assert np.isfinite(np.asarray(f)).all()
+        err = (np.abs(np.asarray(k.x)[ok] - np.asarray(a.x)[ok]).max(-1) / scale).max()
+        assert err < tol, (gemms, err)
+
+
+def test_gemm_kernels_selection_and_errors():
+    with pytest.raises(UsageError, match="QPSettings.factor_gemms='gpu'; allowed: xla, pallas, pallas_x3"):
+        QPSettings.warm(factor_gemms="gpu").validate()
+    arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
+    # with trsm (the CPU's triangular) only K0 is the kernel's: L⁻¹Āᵀ comes from the solve
+    st = QPSettings.warm(ITERS, prox_every=10, factor_gemms="pallas")
+    text = str(jax.make_jaxpr(lambda *a: solve(*a, st))(*arrs))
+    assert "mjx_loco_qp_k" in text and "mjx_loco_qp_gram" not in text
+    a, b = solve(*arrs, st), solve(*arrs, QPSettings.warm(ITERS, prox_every=10))
+    np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=1e-4, atol=1e-4)
+    with jax.enable_x64(True):
+        with pytest.raises(UsageError, match="factor_gemms='pallas_x3' needs float32"):
+            solve(*(np.asarray(a, np.float64) for a in arrs), QPSettings.warm(ITERS, factor_gemms="pallas_x3"))
+
+
+@pytest.mark.parametrize("precision", ["ieee", "x3"])
+def test_gemm_kernels_lower_to_triton(lower_triton, precision):
+    """As test_loop_kernel_lowers_to_triton, for k_call and gram_call at the closed chain's n 38, M 64."""
+    n, M, B = 38, 64, 3
+
+    def one(P, A, r, L):
+        K, s, d = fused.k_call(P[None], A[None], r[None], 1e-6, 1e6, precision=precision, interpret=False)
+        Bt, S = fused.gram_call(L[None], A[None], precision=precision, interpret=False)
+        return K[0], s[0], d[0], Bt[0], S[0]
+
+    assert lower_triton(one, [(B, n, n), (B, M, n), (B, M), (B, n, 64)]) == [True, True]

@@ -31,7 +31,7 @@ def test_bad_input_is_a_one_line_error_and_overwrites_nothing(tmp_path):
     r = subprocess.run([sys.executable, tool, "--kernels", "lanes"], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
     assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, scale, scale_k, "
-                                "chol_top, chain, matvec, rowloop, factor, factor_loop")
+                                "chol_top, factor_gemms, chain, matvec, rowloop, factor, factor_loop")
     (tmp_path / "triton_offline.json").write_text("{}")
     r = subprocess.run([sys.executable, tool, "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2 and (tmp_path / "triton_offline.json").read_text() == "{}"
@@ -105,3 +105,15 @@ def test_the_scale_kernel_and_its_k_mode_need_a_copy_that_has_it(tmp_path):
         assert r.returncode == 2 and not (tmp_path / "o").exists()
         assert r.stderr.strip() == ("triton_offline: --kernels scale_k needs --fused-from a qp/fused.py whose "
                                     "scale_call takes k_rows (docs/bench/h200-s30/K_scale_kernel_K0.patch applied)")
+
+
+def test_lowers_the_factor_gemm_kernels_at_their_warps():
+    """`factor_gemms`: qp/fused.py's K0 and Gram kernels, IEEE and 3xTF32, one module each, at the
+    warps the screen chose (fused._K_WARPS, _GRAM_WARPS); only the 3xTF32 ones ask for TF32x3 dots."""
+    from mjx_loco.qp import fused
+    mods = triton_offline._lower(triton_offline._specs(["factor_gemms"], 38, 42))
+    assert sorted(mods) == ["gram_ieee", "gram_x3", "k_ieee", "k_x3"]
+    for name, (text, warps) in mods.items():
+        kind, prec = name.split("_")
+        assert warps == (fused._K_WARPS if kind == "k" else fused._GRAM_WARPS)[prec]
+        assert ("tf32x3" in text) == (prec == "x3"), name

@@ -71,7 +71,7 @@ class _ArgParser(argparse.ArgumentParser):
 
 
 def _parse(argv):
-    from mjx_loco.qp.admm import FACTOR_PRODUCTS, FACTOR_TOPS, MATVECS, TRIANGULAR
+    from mjx_loco.qp.admm import FACTOR_GEMMS, FACTOR_PRODUCTS, FACTOR_TOPS, MATVECS, TRIANGULAR
     p = _ArgParser(prog="python -m mjx_loco.bench.qp", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--batches", default=None, help="comma-separated batch sizes (default 4096,8192,16384)")
@@ -108,6 +108,9 @@ def _parse(argv):
     p.add_argument("--factor-top", default=None, choices=FACTOR_TOPS,
                    help="QPSettings.factor_top for the warm settings (speed only; default: the settings' own: "
                         "auto = the top level of blocked_chol as two Pallas kernels on a GPU)")
+    p.add_argument("--factor-gemms", default=None, choices=FACTOR_GEMMS,
+                   help="QPSettings.factor_gemms for the warm settings (default: the settings' own, xla): K0, "
+                        "L⁻¹Āᵀ and S as per-QP kernels, IEEE float32 (pallas) or 3xTF32 (pallas_x3) dots")
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
@@ -382,6 +385,8 @@ def _main(argv: Sequence[str] | None = None) -> None:
         warm_s = dataclasses.replace(warm_s, **speed).validate()
     if a.factor_top is not None:
         warm_s = dataclasses.replace(warm_s, factor_top=a.factor_top).validate()
+    if a.factor_gemms is not None:
+        warm_s = dataclasses.replace(warm_s, factor_gemms=a.factor_gemms).validate()
     loop_s = _loop_settings(warm_s, a.loop_warps, a.loop_sym, ctrl_passes) if "pallas" in a.warm_backends else {}
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,

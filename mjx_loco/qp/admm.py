@@ -89,6 +89,7 @@ SCALES = ("xla", "pallas", "auto")         # QPSettings.scale
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
 FACTOR_PRODUCTS = ("einsum", "reduce")        # QPSettings.factor_products
 FACTOR_TOPS = ("xla", "pallas", "auto")       # QPSettings.factor_top
+FACTOR_GEMMS = ("xla", "pallas", "pallas_x3")  # QPSettings.factor_gemms
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -183,6 +184,15 @@ class QPSettings:
     # The controller uses "auto"; the default stays "xla" (the cold default is then one program
     # everywhere).
     factor_top: str = "xla"
+    # How the factor forms its three products K0 = P̄ + Āᵀdiag(ρ)Ā (with the conditioning guard's σ
+    # and dK), L⁻¹Āᵀ and S = (L⁻¹Āᵀ)ᵀ(L⁻¹Āᵀ): "xla" (einsums: cuBLAS gemms and XLA fusions on a GPU),
+    # or one Pallas kernel per QP for K0 and one for L⁻¹Āᵀ with S (qp/fused.py k_call, gram_call),
+    # with IEEE float32 dots ("pallas") or 3xTF32 dots on the tensor cores ("pallas_x3"; emulated in
+    # float32 off the GPU). L⁻¹Āᵀ and S by the kernel only with triangular "blocked" or
+    # "blocked_chol" (trsm makes L⁻¹Āᵀ in its solve). Float32 only; interpreted off the GPU.
+    # Session 34 wrote them after a CPU screen (qp/fused.py, BENCHMARKS.md); they have NOT been timed
+    # on a GPU, so nothing uses them by default and the controller keeps "xla".
+    factor_gemms: str = "xla"
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
@@ -290,6 +300,8 @@ class QPSettings:
             bad(f"QPSettings.factor_products={self.factor_products!r}; allowed: {', '.join(FACTOR_PRODUCTS)}")
         if self.factor_top not in FACTOR_TOPS:
             bad(f"QPSettings.factor_top={self.factor_top!r}; allowed: {', '.join(FACTOR_TOPS)}")
+        if self.factor_gemms not in FACTOR_GEMMS:
+            bad(f"QPSettings.factor_gemms={self.factor_gemms!r}; allowed: {', '.join(FACTOR_GEMMS)}")
         if self.factor_top == "pallas" and self.triangular != "blocked_chol":
             bad(f"QPSettings.factor_top='pallas' is the top level of triangular='blocked_chol'; got "
                 f"triangular={self.triangular!r} (use factor_top='auto', which follows triangular='auto')")
@@ -559,13 +571,17 @@ def chol_inv_blocked(K, leaf: int = 8, shift=None, products: str = "einsum"):
     return jnp.concatenate([top, jnp.concatenate([X21, X22], axis=-1)], axis=-2)
 
 
-def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None):
+def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None, gemms="xla"):
     """K0 = P + Aᵀdiag(ρ)A and σ (B,), raised per QP to cap cond(K0 + σI) (see _factor), and
     dK (B,n): √diag(K) (regularised), whose diagonal stands in for L where the factor fails.
     K = K0 + σI is left to the caller (chol_inv_blocked adds σ in its leaves).
     rhoA: diag(ρ)A if the scale kernel made it (fused.scale_call's rho_rows), else None. Why
     (session 33): XLA wrote ρ∘A out as its own pass before K's gemm (106 µs per 16384 controller
-    QPs on an H100); the scale kernel has A in registers and writes it for +47 µs."""
+    QPs on an H100); the scale kernel has A in registers and writes it for +47 µs.
+    gemms: "xla", or "ieee" / "x3" for all of it as qp/fused.py's k_call (QPSettings.factor_gemms)."""
+    if gemms != "xla":
+        from mjx_loco.qp import fused
+        return fused.k_call(P, A, rho_vec, sigma, max_cond, precision=gemms)
     if rhoA is None:
         K0 = P + jnp.einsum("bki,bk,bkj->bij", A, rho_vec, A, precision=HIGHEST)
     else:
@@ -581,7 +597,7 @@ def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None):
 
 
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum", top="xla",
-            linv_cols=None, rhoA=None):
+            linv_cols=None, rhoA=None, gemms="xla"):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -596,7 +612,8 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
 
     top: QPSettings.factor_top, resolved ("xla" or "pallas"; used with triangular "blocked_chol").
     linv_cols: with top "pallas", also L⁻¹ with zero columns up to this width (_Factor.Lp, the loop
-    kernel's tile). rhoA: diag(ρ)A, from the scale kernel (_k_matrix).
+    kernel's tile). rhoA: diag(ρ)A, from the scale kernel (_k_matrix). gemms: QPSettings.factor_gemms
+    resolved to "xla", "ieee" or "x3" (qp/fused.py k_call and, with a blocked triangular, gram_call).
     """
     n = q.shape[-1]
     Lp = None
@@ -604,7 +621,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     if A.shape[-2] > rho_vec.shape[-1]:
         # Ā's zero rows past m (fused.scale_call's pad_rows): L⁻¹Āᵀ and S come out padded; any ρ
         rho_vec = jnp.pad(rho_vec, ((0, 0), (0, A.shape[-2] - rho_vec.shape[-1])), constant_values=1.0)
-    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA)
+    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, gemms)
     m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
@@ -632,13 +649,19 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     if triangular in ("blocked", "blocked_chol"):
         if triangular == "blocked":
             Linv = tri_inv_blocked(L, products=products)
-        Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
+        if gemms != "xla":
+            from mjx_loco.qp import fused
+            # from the padded copy when there is one: its rows are 16-byte aligned (see chol_top_assemble)
+            Bt, S = fused.gram_call(Linv if Lp is None else Lp, A, precision=gemms)
+        else:
+            Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
     else:   # one triangular solve for [A^T, I]
         rhs = jnp.concatenate([jnp.swapaxes(A, -1, -2), jnp.broadcast_to(eye, L.shape)], axis=-1)  # (B, n, m+n)
         W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
         Bt, Linv = W[..., :m], W[..., m:]
     b = _mv(Linv, q - sig[:, None] * xc)
-    S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
+    if gemms == "xla" or triangular not in ("blocked", "blocked_chol"):
+        S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
     cvec = -_mtv(Bt, b)
     return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad, Lp=Lp)
 
@@ -701,13 +724,14 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
     dtype = qs.dtype
     kernel = bool(segs) and _use_loop_kernel(settings, dtype, bounds)
     top = "pallas" if _use_top_kernel(settings, dtype) else "xla"
+    gemms = _gemms_mode(settings, dtype)
     # with the loop kernel, the top-level kernel also writes L⁻¹ padded to the loop kernel's tile
     linv_cols = None
     if kernel and top == "pallas":
         from mjx_loco.qp import fused
         linv_cols = fused.padded_sizes(qs.shape[-1], ls.shape[-1])[0]
     F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                settings.factor_products, top, linv_cols, rhoA)
+                settings.factor_products, top, linv_cols, rhoA, gemms)
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -717,7 +741,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
             F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                        settings.factor_products, top)
+                        settings.factor_products, top, gemms=gemms)
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):
@@ -806,8 +830,9 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
                     and _use_pass_kernel(settings, "residuals", dtype) and not settings.polish_rounds)
         # With the loop kernel (pad_rows) the kernel also writes diag(ρ)Ā for K's gemm, with the
         # per-row ρ made as below (_rho_vector on the scaled bounds): one XLA pass fewer (_k_matrix)
+        # (not with QPSettings.factor_gemms' K kernel, which scales Ā's rows by ρ itself)
         rho_rows = ((l, u, rho, settings.rho_eq_scale, settings.rho_min, settings.inf_bound, RHO_TOL)
-                    if pad_rows else None)
+                    if pad_rows and settings.factor_gemms == "xla" else None)
         Ps, qs, As, D, E, cs, fin_pqa, *rA = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
                                                               settings.p_symmetric, pad_rows=pad_rows,
                                                               rho_rows=rho_rows)
@@ -1048,6 +1073,16 @@ def _use_top_kernel(settings, dtype) -> bool:
         return True
     from mjx_loco._compat import on_gpu
     return ok and on_gpu() and settings.triangular in ("auto", "blocked_chol")     # auto
+
+
+def _gemms_mode(settings, dtype) -> str:
+    """QPSettings.factor_gemms resolved for admm._factor: "xla", or the kernels' dots "ieee" / "x3"."""
+    if settings.factor_gemms == "xla":
+        return "xla"
+    if jnp.dtype(dtype) != jnp.float32:
+        raise UsageError(f"QPSettings.factor_gemms={settings.factor_gemms!r} needs float32; got dtype "
+                         f"{jnp.dtype(dtype).name}; use factor_gemms='xla'")
+    return "ieee" if settings.factor_gemms == "pallas" else "x3"
 
 
 def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:

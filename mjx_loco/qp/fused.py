@@ -931,3 +931,143 @@ def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None):
         **kw,
     )(X11.astype(f32), L21.astype(f32), X22.astype(f32), dK.astype(f32))
     return outs[:-1], outs[-1][:, 0] > 0.5
+
+
+# ------------------------------------------------------------------------------------------
+# The factor's three products as per-QP kernels (QPSettings.factor_gemms="pallas" | "pallas_x3"):
+# K0 = P̄ + Āᵀdiag(ρ)Ā with the conditioning guard's σ and dK (k_call), then L⁻¹Āᵀ and
+# S = (L⁻¹Āᵀ)ᵀ(L⁻¹Āᵀ) (gram_call).
+#
+# Why (session 34, a CPU screen; NOT timed on a GPU yet): in session 33's trace of the controller's
+# warm solve (H100, 16384 QPs, n 38, m 42) these products take ~0.76 ms of the 2.41 ms of kernels:
+# the cuBLAS gemms of K (204 µs), L⁻¹Āᵀ (238) and S (169), and K = P̄ + gemm with the guard's row
+# sums (107), plus diag(ρ)Ā written by the scale kernel for K's gemm (~47). By bytes moved, one
+# pass per QP that reads P̄, Ā and ρ and writes K0 has a floor of ~120 µs, one that reads L⁻¹ and Ā
+# and writes L⁻¹Āᵀ and S ~230 µs. The products are float32 FMA work too: at the 64 × 64 tiles
+# (n 38 and M 64 padded), K is 262k FMAs per QP, L⁻¹Āᵀ and S 524k: 4.3 and 8.6 GFMA per 16384 QPs,
+# 128 and 256 µs at the H100's FP32 peak. Hence the "pallas_x3" form: the same dots as 3xTF32 on
+# the tensor cores (wgmma: a·b ≈ hi·hi + hi·lo + lo·hi, with hi, lo the TF32 parts), whose
+# accuracy in these products session 31 checked by emulation on the CPU (BENCHMARKS.md: cold
+# 2.0e-5 / 1.5e-4, warm 8.2e-3 / 6.8e-2, as float32's). Plain TF32 would wreck the QP.
+# Warps from ptxas's counts (experiments/triton_offline.py --kernels factor_gemms, sm_90a): at 4
+# warps the IEEE forms got 32 registers and a ~7 kB stack (spills); at 8 warps 65 (K) and 80
+# (Gram) registers with none. The 3xTF32 forms: K 130 registers at 8 warps, Gram 130 at 4.
+# Off the GPU (Pallas' interpreter; XLA's CPU dot has no 3xTF32) "pallas_x3" emulates 3xTF32 in
+# float32 (_tf32_split), so the CPU tests see its rounding.
+
+GEMM_PRECISIONS = ("ieee", "x3")
+_K_WARPS = {"ieee": 8, "x3": 8}
+_GRAM_WARPS = {"ieee": 8, "x3": 4}
+
+
+def _tf32_split(a):
+    """(hi, lo): hi = a rounded to TF32 (10 mantissa bits, to nearest, ties away from zero, as PTX's
+    cvt.rna.tf32.f32), lo = a − hi rounded the same way: Triton's 3xTF32 operand split, in float32."""
+    def rna(v):
+        bits = jax.lax.bitcast_convert_type(v, jnp.uint32)
+        bits = (bits + jnp.uint32(0x1000)) & jnp.uint32(0xFFFFE000)
+        return jnp.where(jnp.abs(v) < jnp.inf, jax.lax.bitcast_convert_type(bits, jnp.float32), v)
+    hi = rna(a)
+    return hi, rna(a - hi)
+
+
+def _dot_p(a, b, ca, cb, precision, emulate):
+    """In a kernel: a·b contracting a's axis ca with b's axis cb, at IEEE float32 or as 3xTF32
+    (`emulate`: by _tf32_split and three IEEE dots, for the interpreter)."""
+    dims = (((ca,), (cb,)), ((), ()))
+
+    def dot(x, y, p):
+        return jax.lax.dot_general(x, y, dims, precision=p, preferred_element_type=jnp.float32)
+    if precision == "ieee":
+        return dot(a, b, (HIGHEST, HIGHEST))
+    if not emulate:
+        return dot(a, b, jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3)
+    (ah, al), (bh, bl) = _tf32_split(a), _tf32_split(b)
+    ie = (HIGHEST, HIGHEST)
+    return dot(ah, bl, ie) + dot(al, bh, ie) + dot(ah, bh, ie)
+
+
+def _k_kernel(P_ref, A_ref, r_ref, K_ref, dK_ref, st_ref, *, n, m, rows, sigma, max_cond, precision, emulate):
+    from jax.experimental.pallas import triton as plt
+
+    N, M = P_ref.shape[-1], A_ref.shape[-2]
+    iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    iM = jax.lax.broadcasted_iota(jnp.int32, (M,), 0)
+    P = plt.load(P_ref, mask=_mask2(n, n, N, N), other=0.0)
+    A = plt.load(A_ref, mask=_mask2(rows, n, M, N), other=0.0)
+    r = plt.load(r_ref, mask=iM < m, other=1.0)        # rows past m: ρ = 1 on zero rows of Ā (admm._factor)
+    K = P + _dot_p(A, A * r[:, None], 0, 0, precision, emulate)
+    # admm._k_matrix's guard, op for op: σ ≥ ‖K0‖∞ / max_cond, dK = √|diag K0 + σ| (≥ √σ)
+    sig = jnp.maximum(sigma, jnp.max(jnp.sum(jnp.abs(K), axis=1)) / max_cond)
+    sig = jnp.where(_fin(sig), sig, sigma)
+    eye = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0) == jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.sum(jnp.where(eye, K, 0.0), axis=1) + sig), sig))
+    dK = jnp.where(_fin(dK), dK, 1.0)
+    plt.store(K_ref, K, mask=_mask2(n, n, N, N))
+    plt.store(dK_ref, dK, mask=iN < n)
+    iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
+    st_ref[...] = jnp.where(iS == 0, sig, 0.0)
+
+
+def k_call(P, A, rho, sigma, max_cond, precision="ieee", interpret=None, warps=None):
+    """admm._k_matrix as one kernel per QP: (K0 (B,n,n), σ (B,), dK (B,n)) from P̄ (B,n,n), Ā (B,rows,n)
+    (rows ≥ m: zero rows past m, fused.scale_call's pad_rows) and ρ per row (B,m). `precision`
+    "ieee" (float32 FMA) or "x3" (3xTF32 on the tensor cores; emulated when interpreted)."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = P.shape[0], P.shape[-1]
+    rows, m = A.shape[-2], rho.shape[-1]
+    N, M = _pow2(n), _pow2(rows)
+    f32 = jnp.float32
+    interpret, vec, mat, kw = _program_specs(warps or _K_WARPS[precision], interpret)
+    kernel = functools.partial(_k_kernel, n=n, m=m, rows=rows, sigma=float(sigma), max_cond=float(max_cond),
+                               precision=precision, emulate=bool(interpret))
+    K, dK, st = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, n, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
+                   jax.ShapeDtypeStruct((Bn, _NSTAT), f32)),
+        grid=(Bn,),
+        in_specs=[mat(N, N), mat(M, N), vec(M)],
+        out_specs=(mat(N, N), vec(N), vec(_NSTAT)),
+        interpret=interpret,
+        name="mjx_loco_qp_k",
+        **kw,
+    )(P.astype(f32), A.astype(f32), rho.astype(f32))
+    return K, st[:, 0], dK
+
+
+def _gram_kernel(L_ref, A_ref, Bt_ref, S_ref, *, n, rows, precision, emulate):
+    from jax.experimental.pallas import triton as plt
+
+    N, M = L_ref.shape[-1], A_ref.shape[-2]
+    L = plt.load(L_ref, mask=_mask2(n, n, N, N), other=0.0)
+    A = plt.load(A_ref, mask=_mask2(rows, n, M, N), other=0.0)
+    # Bt = L⁻¹Āᵀ, then S = Btᵀ Bt. ptxas (sm_90a, IEEE, 8 warps): 80 registers in this form, against
+    # 255 and spills for C = Ā L⁻ᵀ, S = C Cᵀ with Bt = Cᵀ stored (experiments/triton_offline.py).
+    Bt = _dot_p(L, A, 1, 1, precision, emulate)
+    S = _dot_p(Bt, Bt, 0, 0, precision, emulate)
+    plt.store(Bt_ref, Bt, mask=_mask2(n, rows, N, M))
+    plt.store(S_ref, S, mask=_mask2(rows, rows, M, M))
+
+
+def gram_call(L, A, precision="ieee", interpret=None, warps=None):
+    """admm._factor's Bt = L⁻¹Āᵀ (B,n,rows) and S = Btᵀ Bt (B,rows,rows) as one kernel per QP, from
+    L⁻¹ (B,n,c), c ≥ n (columns past n, as in _Factor.Lp, are not read), and Ā (B,rows,n)."""
+    from jax.experimental import pallas as pl
+
+    Bn, n = L.shape[0], L.shape[1]
+    rows = A.shape[-2]
+    N, M = _pow2(n), _pow2(rows)
+    f32 = jnp.float32
+    interpret, vec, mat, kw = _program_specs(warps or _GRAM_WARPS[precision], interpret)
+    kernel = functools.partial(_gram_kernel, n=n, rows=rows, precision=precision, emulate=bool(interpret))
+    return pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((Bn, n, rows), f32), jax.ShapeDtypeStruct((Bn, rows, rows), f32)),
+        grid=(Bn,),
+        in_specs=[mat(N, N), mat(M, N)],
+        out_specs=(mat(N, M), mat(M, M)),
+        interpret=interpret,
+        name="mjx_loco_qp_gram",
+        **kw,
+    )(L.astype(f32), A.astype(f32))
