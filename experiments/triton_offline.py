@@ -36,7 +36,8 @@ n × m from --n, --m: it compiles on the GPU in seconds, so it calibrates this h
 with the row index dynamic in a loop, so that one row's k loads are emitted once). `factor` and
 `factor_loop` are session 13's factor kernel and one-kernel solve (timed slower than XLA's setup,
 then removed): only with --fused-from a copy that has them, `git show cf4c826:mjx_loco/qp/fused.py`.
-`factor_gemms`: QPSettings.factor_gemms' K0 and Gram kernels (k_call, gram_call), IEEE and 3xTF32.
+`factor_gemms`: QPSettings.factor_gemms' K0 and Gram kernels (k_call, gram_call) and the scale kernel
+with K0 in it (`scalek`, QPSettings.factor_k_in_scale), IEEE and 3xTF32.
 `scale` is the scale kernel as the controller runs it; `scale_k` is session 30's K mode of it (the
 factor's K0 by an in-kernel dot: it spilled ~10 kB a thread and ran the solve 3.6x slower), only
 with --fused-from a copy that has it (docs/bench/h200-s30/K_scale_kernel_K0.patch applied).
@@ -238,6 +239,12 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
             out[f"gram_{prec}"] = (lambda L, A, prec=prec: fused.gram_call(L, A, precision=prec,  # noqa: E731
                                                                             interpret=False),
                                    [(B, n, N), (B, M, n)], fused._GRAM_WARPS[prec], (f"gram_{prec}",))
+            # the scale kernel with K0 made in it (QPSettings.factor_k_in_scale: scale_call's k_out)
+            fn = lambda P, q, A, d, e, c, lo, hi, r, prec=prec: fused.scale_call(  # noqa: E731
+                P, q, A, (d, e, c), 1, True, interpret=False, pad_rows=True,
+                rho_rows=(lo, hi, r, 1e3, 1e-6, 1e20, 1e-4), k_out=(prec, 1e-6, 1e6))
+            out[f"scalek_{prec}"] = (fn, [(B, n, n), vec_n, (B, m, n), vec_n, vec_m, (B,), vec_m, vec_m, (B,)],
+                                     fused._SCALE_K_WARPS[prec], (f"scalek_{prec}",))
     # the controller's σ and max_cond, as admm passed them; the kernels' tiles are 16 wide, so
     # their own padding to 16⌈n/16⌉ × 16⌈m/16⌉ happens inside the call
     if _OLD_KERNELS.keys() & set(kernels):

@@ -60,17 +60,22 @@ def controller_settings(loop: str, passes: str | None = None, variant: str | Non
 
 
 def parse_variant(variant: str | None) -> dict:
-    """--variants' "field=value+field=value" as QPSettings keywords (string fields only)."""
+    """--variants' "field=value+field=value" as QPSettings keywords (string fields, and bool ones
+    as true / false)."""
     if not variant:
         return {}
-    fields = {f.name: f for f in dataclasses.fields(admm.QPSettings)}
+    default = admm.QPSettings()
     kw = {}
     for item in variant.split("+"):
         k, eq, v = item.partition("=")
-        if not eq or k not in fields or not isinstance(getattr(admm.QPSettings(), k), str):
-            raise SystemExit(f"--variants: {item!r} is not field=value with a string field of QPSettings "
-                             f"(e.g. factor_gemms=pallas)")
-        kw[k] = v
+        cur = getattr(default, k, None) if eq else None
+        if isinstance(cur, bool) and v in ("true", "false"):
+            kw[k] = v == "true"
+        elif isinstance(cur, str):
+            kw[k] = v
+        else:
+            raise SystemExit(f"--variants: {item!r} is not field=value with a string field of QPSettings, or a "
+                             f"bool one = true|false (e.g. factor_gemms=pallas, factor_k_in_scale=true)")
     return kw
 
 

@@ -607,3 +607,9 @@ def test_warm_gap_probe_runs(tmp_path):
         warm_gap.main(["--variants", "factor_gemms=gpu"])
     with pytest.raises(SystemExit, match="--variants: 'iters=3' is not field=value with a string field"):
         warm_gap.main(["--variants", "iters=3"])
+    with pytest.raises(SystemExit, match="--variants: 'factor_k_in_scale=1' is not field=value"):
+        warm_gap.main(["--variants", "factor_k_in_scale=1"])
+    assert warm_gap.parse_variant("factor_gemms=pallas_x3+factor_k_in_scale=true") == {
+        "factor_gemms": "pallas_x3", "factor_k_in_scale": True}
+    with pytest.raises(SystemExit, match="factor_k_in_scale=True makes K0 with factor_gemms' kernel dots"):
+        warm_gap.main(["--variants", "factor_k_in_scale=true"])

@@ -736,30 +736,71 @@ def test_k_and_gram_kernels_are_the_factors_products(precision, tol):
 
 def test_controller_solve_with_the_gemm_kernels():
     """The controller's GPU program (scale, loop, residual and top-level kernels) with
-    factor_gemms: K0 and L⁻¹Āᵀ with S come from the two kernels, and the solution is
-    factor_gemms="xla"'s to float32 rounding (3xTF32: to its rounding), with the same flags, also
-    where a factor fails."""
+    factor_gemms: K0 and L⁻¹Āᵀ with S come from the two kernels (K0 from the scale kernel with
+    factor_k_in_scale), and the solution is factor_gemms="xla"'s to float32 rounding (3xTF32: to
+    its rounding), with the same flags, also where a factor fails."""
     arrs, warm, base = _gpu_program_ms()
     a = solve(*arrs, base, warm=warm)
     ok = [0, 1, 3]
     scale = np.maximum(1.0, np.abs(np.asarray(a.x)[ok]).max(-1))
-    for gemms, tol in (("pallas", 1e-4), ("pallas_x3", 1e-3)):
-        st = dataclasses.replace(base, factor_gemms=gemms).validate()
+    # With K0 in the scale kernel the tolerance is float32 rounding amplified by K's conditioning:
+    # its K0 agrees with k_call's to ~1e-8 relative on these QPs (n 50), and L⁻¹ moves by ~1e-4.
+    for gemms, kis, tol in (("pallas", False, 1e-4), ("pallas_x3", False, 1e-3), ("pallas", True, 1e-3),
+                            ("pallas_x3", True, 1e-3)):
+        st = dataclasses.replace(base, factor_gemms=gemms, factor_k_in_scale=kis).validate()
         text = str(jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs))
-        for name in ("mjx_loco_qp_k", "mjx_loco_qp_gram", "mjx_loco_qp_chol_top_b", "mjx_loco_qp_loop"):
+        for name in ("mjx_loco_qp_gram", "mjx_loco_qp_chol_top_b", "mjx_loco_qp_loop"):
             assert name in text, (gemms, name)
+        assert ("mjx_loco_qp_k" in text) == (not kis), (gemms, kis)
         k = solve(*arrs, st, warm=warm)
         np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
         assert np.asarray(k.flags)[2] & FLAG_FACTOR_FAILED
         for f in (k.x, k.y, k.z):
             assert np.isfinite(np.asarray(f)).all()
         err = (np.abs(np.asarray(k.x)[ok] - np.asarray(a.x)[ok]).max(-1) / scale).max()
-        assert err < tol, (gemms, err)
+        assert err < tol, (gemms, kis, err)
+
+
+@pytest.mark.parametrize("precision,tol", [("ieee", 1e-6), ("x3", 1e-5)])
+def test_scale_kernel_makes_k0(precision, tol):
+    """k_out: the scale kernel's K0, σ and dK are k_call's on its own P̄, Ā and per-row ρ (to float32
+    rounding; 3xTF32: to its rounding), and its q̄, Ā, D, E, c and finiteness are the plain kernel's,
+    bit for bit."""
+    import jax.numpy as jnp
+    from mjx_loco.qp import admm
+
+    rng = np.random.default_rng(16)
+    (P, q, A), st = _scale_inputs(rng, 3, 38, 42)
+    ax = rng.normal(size=(3, 42)).astype(np.float32)
+    l, u = ax - 1.0, ax + 1.0
+    l[:, :7] = u[:, :7] = ax[:, :7]               # equalities
+    l[:, 7:9], u[:, 7:9] = -1e20, 1e20             # free
+    rho = np.array([0.01, 0.3, 2.0], np.float32)
+    s = QPSettings()
+    rr = (jnp.asarray(l), jnp.asarray(u), jnp.asarray(rho), s.rho_eq_scale, s.rho_min, s.inf_bound, admm.RHO_TOL)
+    plain = fused.scale_call(P, q, A, st, 1, p_symmetric=True, pad_rows=True, rho_rows=rr)
+    ko = fused.scale_call(P, q, A, st, 1, p_symmetric=True, pad_rows=True, rho_rows=rr,
+                          k_out=(precision, 1e-6, 1e6))
+    assert len(ko) == 9
+    for a, b in zip(ko[1:7], plain[1:7]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rv = np.asarray(plain[7])[:, :, 0] / np.where(np.asarray(plain[2])[:, :, 0] == 0, 1.0, np.asarray(plain[2])[:, :, 0])
+    rv = np.where(np.asarray(plain[2])[:, :, 0] == 0, 1.0, rv)      # ρ per row, from ρ∘Ā / Ā
+    K, sig, dK = fused.k_call(plain[0], plain[2], jnp.asarray(rv), 1e-6, 1e6, precision=precision)
+    for a, b in ((ko[0], K), (ko[7], sig), (ko[8], dK)):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        ax_ = tuple(range(1, a.ndim))
+        assert (np.abs(a - b).max(axis=ax_) <= tol * np.abs(b).max(axis=ax_)).all()
+    assert np.asarray(ko[7]).min() > 1e-6          # the guard raised σ on these QPs
+    with pytest.raises(ValueError, match="k_out needs rho_rows"):
+        fused.scale_call(P, q, A, st, 1, p_symmetric=True, pad_rows=True, k_out=("ieee", 1e-6, 1e6))
 
 
 def test_gemm_kernels_selection_and_errors():
     with pytest.raises(UsageError, match="QPSettings.factor_gemms='gpu'; allowed: xla, pallas, pallas_x3"):
         QPSettings.warm(factor_gemms="gpu").validate()
+    with pytest.raises(UsageError, match="factor_k_in_scale=True makes K0 with factor_gemms' kernel dots"):
+        QPSettings.warm(factor_k_in_scale=True).validate()
     arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
     # with trsm (the CPU's triangular) only K0 is the kernel's: L⁻¹Āᵀ comes from the solve
     st = QPSettings.warm(ITERS, prox_every=10, factor_gemms="pallas")
@@ -774,12 +815,17 @@ def test_gemm_kernels_selection_and_errors():
 
 @pytest.mark.parametrize("precision", ["ieee", "x3"])
 def test_gemm_kernels_lower_to_triton(lower_triton, precision):
-    """As test_loop_kernel_lowers_to_triton, for k_call and gram_call at the closed chain's n 38, M 64."""
+    """As test_loop_kernel_lowers_to_triton, for k_call, gram_call and the scale kernel with k_out at
+    the closed chain's n 38, m 42 (M 64)."""
     n, M, B = 38, 64, 3
 
-    def one(P, A, r, L):
-        K, s, d = fused.k_call(P[None], A[None], r[None], 1e-6, 1e6, precision=precision, interpret=False)
+    def one(P, A, r, L, q, A0, d, e, lo, hi):
+        K, s, d_ = fused.k_call(P[None], A[None], r[None], 1e-6, 1e6, precision=precision, interpret=False)
         Bt, S = fused.gram_call(L[None], A[None], precision=precision, interpret=False)
-        return K[0], s[0], d[0], Bt[0], S[0]
+        sk = fused.scale_call(P[None], q[None], A0[None], (d[None], e[None], r[:1]), 1, True, interpret=False,
+                              pad_rows=True, rho_rows=(lo[None], hi[None], r[:1], 1e3, 1e-6, 1e20, 1e-4),
+                              k_out=(precision, 1e-6, 1e6))
+        return K[0], s[0], d_[0], Bt[0], S[0], sk[0][0], sk[7][0], sk[8][0]
 
-    assert lower_triton(one, [(B, n, n), (B, M, n), (B, M), (B, n, 64)]) == [True, True]
+    assert lower_triton(one, [(B, n, n), (B, M, n), (B, M), (B, n, 64), (B, n), (B, 42, n), (B, n), (B, 42),
+                              (B, 42), (B, 42)]) == [True, True, True]

@@ -108,12 +108,13 @@ def test_the_scale_kernel_and_its_k_mode_need_a_copy_that_has_it(tmp_path):
 
 
 def test_lowers_the_factor_gemm_kernels_at_their_warps():
-    """`factor_gemms`: qp/fused.py's K0 and Gram kernels, IEEE and 3xTF32, one module each, at the
-    warps the screen chose (fused._K_WARPS, _GRAM_WARPS); only the 3xTF32 ones ask for TF32x3 dots."""
+    """`factor_gemms`: qp/fused.py's K0 and Gram kernels and the scale kernel with K0 (k_out), IEEE and
+    3xTF32, one module each, at the warps the screen chose (fused._K_WARPS, _GRAM_WARPS,
+    _SCALE_K_WARPS); only the 3xTF32 ones ask for TF32x3 dots."""
     from mjx_loco.qp import fused
     mods = triton_offline._lower(triton_offline._specs(["factor_gemms"], 38, 42))
-    assert sorted(mods) == ["gram_ieee", "gram_x3", "k_ieee", "k_x3"]
+    assert sorted(mods) == ["gram_ieee", "gram_x3", "k_ieee", "k_x3", "scalek_ieee", "scalek_x3"]
     for name, (text, warps) in mods.items():
         kind, prec = name.split("_")
-        assert warps == (fused._K_WARPS if kind == "k" else fused._GRAM_WARPS)[prec]
+        assert warps == {"k": fused._K_WARPS, "gram": fused._GRAM_WARPS, "scalek": fused._SCALE_K_WARPS}[kind][prec]
         assert ("tf32x3" in text) == (prec == "x3"), name

@@ -111,6 +111,9 @@ def _parse(argv):
     p.add_argument("--factor-gemms", default=None, choices=FACTOR_GEMMS,
                    help="QPSettings.factor_gemms for the warm settings (default: the settings' own, xla): K0, "
                         "L⁻¹Āᵀ and S as per-QP kernels, IEEE float32 (pallas) or 3xTF32 (pallas_x3) dots")
+    p.add_argument("--factor-k-in-scale", action="store_true",
+                   help="QPSettings.factor_k_in_scale for the warm settings (with --factor-gemms pallas or "
+                        "pallas_x3): K0 made in the scale kernel where it runs for the loop kernel")
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
@@ -385,8 +388,9 @@ def _main(argv: Sequence[str] | None = None) -> None:
         warm_s = dataclasses.replace(warm_s, **speed).validate()
     if a.factor_top is not None:
         warm_s = dataclasses.replace(warm_s, factor_top=a.factor_top).validate()
-    if a.factor_gemms is not None:
-        warm_s = dataclasses.replace(warm_s, factor_gemms=a.factor_gemms).validate()
+    if a.factor_gemms is not None or a.factor_k_in_scale:
+        warm_s = dataclasses.replace(warm_s, factor_gemms=a.factor_gemms or warm_s.factor_gemms,
+                                     factor_k_in_scale=a.factor_k_in_scale or warm_s.factor_k_in_scale).validate()
     loop_s = _loop_settings(warm_s, a.loop_warps, a.loop_sym, ctrl_passes) if "pallas" in a.warm_backends else {}
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   jax_version=jax.__version__, jaxlib_version=jaxlib.__version__, device=dev_name,

@@ -193,6 +193,12 @@ class QPSettings:
     # Session 34 wrote them after a CPU screen (qp/fused.py, BENCHMARKS.md); they have NOT been timed
     # on a GPU, so nothing uses them by default and the controller keeps "xla".
     factor_gemms: str = "xla"
+    # With factor_gemms "pallas" or "pallas_x3", and the scale kernel running for the loop kernel
+    # (Ā padded to its tile: QPSettings.scale/loop/residuals on the kernels, iters > 0, no polishing):
+    # True makes K0, σ and dK inside the scale kernel (fused.scale_call's k_out, 8 warps) instead of
+    # in k_call, so P̄ is never written and read back. Elsewhere K0 comes from k_call. Session 34,
+    # after a ptxas screen (136 registers at 8 warps with 3xTF32 dots); NOT timed on a GPU.
+    factor_k_in_scale: bool = False
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
@@ -302,6 +308,9 @@ class QPSettings:
             bad(f"QPSettings.factor_top={self.factor_top!r}; allowed: {', '.join(FACTOR_TOPS)}")
         if self.factor_gemms not in FACTOR_GEMMS:
             bad(f"QPSettings.factor_gemms={self.factor_gemms!r}; allowed: {', '.join(FACTOR_GEMMS)}")
+        if self.factor_k_in_scale and self.factor_gemms == "xla":
+            bad("QPSettings.factor_k_in_scale=True makes K0 with factor_gemms' kernel dots; got factor_gemms='xla' "
+                "(use 'pallas' or 'pallas_x3')")
         if self.factor_top == "pallas" and self.triangular != "blocked_chol":
             bad(f"QPSettings.factor_top='pallas' is the top level of triangular='blocked_chol'; got "
                 f"triangular={self.triangular!r} (use factor_top='auto', which follows triangular='auto')")
@@ -597,7 +606,7 @@ def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None, gemms="xla"):
 
 
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum", top="xla",
-            linv_cols=None, rhoA=None, gemms="xla"):
+            linv_cols=None, rhoA=None, gemms="xla", kpre=None):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -614,6 +623,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     linv_cols: with top "pallas", also L⁻¹ with zero columns up to this width (_Factor.Lp, the loop
     kernel's tile). rhoA: diag(ρ)A, from the scale kernel (_k_matrix). gemms: QPSettings.factor_gemms
     resolved to "xla", "ieee" or "x3" (qp/fused.py k_call and, with a blocked triangular, gram_call).
+    kpre: (K0, σ, dK) already made (the scale kernel's k_out), or None; P is then not read.
     """
     n = q.shape[-1]
     Lp = None
@@ -621,7 +631,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     if A.shape[-2] > rho_vec.shape[-1]:
         # Ā's zero rows past m (fused.scale_call's pad_rows): L⁻¹Āᵀ and S come out padded; any ρ
         rho_vec = jnp.pad(rho_vec, ((0, 0), (0, A.shape[-2] - rho_vec.shape[-1])), constant_values=1.0)
-    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, gemms)
+    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, gemms) if kpre is None else kpre
     m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
@@ -717,10 +727,10 @@ def _admm_loop(F: _Factor, z, y, rho_vec, l, u, iters, settings, y_prev):
 
 
 def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_eq, is_free, segs, bounds,
-                        settings, rhoA=None):
+                        settings, rhoA=None, kpre=None):
     """_solve_flat's factorisation and ADMM segments (XLA ops, or the loop kernel) on the scaled
     QP. Returns (x̃, z, y, y_prev, ρ after its updates, factor failed). rhoA: diag(ρ)Ā from the
-    scale kernel for the first factorisation, or None."""
+    scale kernel for the first factorisation, or None; kpre: (K0, σ, dK) from it, or None (_factor)."""
     dtype = qs.dtype
     kernel = bool(segs) and _use_loop_kernel(settings, dtype, bounds)
     top = "pallas" if _use_top_kernel(settings, dtype) else "xla"
@@ -731,7 +741,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
         from mjx_loco.qp import fused
         linv_cols = fused.padded_sizes(qs.shape[-1], ls.shape[-1])[0]
     F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                settings.factor_products, top, linv_cols, rhoA, gemms)
+                settings.factor_products, top, linv_cols, rhoA, gemms, kpre)
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -815,7 +825,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     if wrho is not None:
         rho = jnp.where(jnp.isfinite(wrho) & (wrho > 0), wrho, rho)
         rho = jnp.clip(rho, RHO_MIN, RHO_MAX)
-    rhoA = None
+    rhoA = kpre = None
 
     # --- scaling ---------------------------------------------------------------------
     if _use_pass_kernel(settings, "scale", dtype):
@@ -830,13 +840,21 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
                     and _use_pass_kernel(settings, "residuals", dtype) and not settings.polish_rounds)
         # With the loop kernel (pad_rows) the kernel also writes diag(ρ)Ā for K's gemm, with the
         # per-row ρ made as below (_rho_vector on the scaled bounds): one XLA pass fewer (_k_matrix)
-        # (not with QPSettings.factor_gemms' K kernel, which scales Ā's rows by ρ itself)
+        # (not with QPSettings.factor_gemms' K kernel, which scales Ā's rows by ρ itself). With
+        # QPSettings.factor_k_in_scale the kernel makes K0, σ and dK from them instead (k_out).
+        k_out = ((_gemms_mode(settings, dtype), settings.sigma, _max_cond(settings, dtype))
+                 if pad_rows and settings.factor_k_in_scale else None)
         rho_rows = ((l, u, rho, settings.rho_eq_scale, settings.rho_min, settings.inf_bound, RHO_TOL)
-                    if pad_rows and settings.factor_gemms == "xla" else None)
+                    if pad_rows and (settings.factor_gemms == "xla" or k_out) else None)
         Ps, qs, As, D, E, cs, fin_pqa, *rA = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
                                                               settings.p_symmetric, pad_rows=pad_rows,
-                                                              rho_rows=rho_rows)
-        rhoA = rA[0] if rA else None
+                                                              rho_rows=rho_rows, k_out=k_out)
+        if k_out:
+            # the kernel wrote K0 in P̄'s place; P̄ itself exists nowhere (the loop kernel needs no
+            # refactorisation, so _factor_and_iterate reads Ps only for K0)
+            kpre, Ps = (Ps, rA[0], rA[1]), None
+        else:
+            rhoA = rA[0] if rA else None
     else:
         fin_pqa = (jnp.all(jnp.isfinite(P_in), axis=(-2, -1)) & jnp.all(jnp.isfinite(q_in), -1)
                    & jnp.all(jnp.isfinite(A_in), axis=(-2, -1)))
@@ -863,7 +881,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     # `prox_every` iterations and at every ρ update. Its fixed point is then the solution of
     # the QP itself (not of P + σI, whose bias is large when the scaled P has eigenvalues
     # near σ, as the TSID force block has).
-    xc = jnp.zeros((B, Ps.shape[-1]), dtype) if wx is None else \
+    xc = jnp.zeros((B, qs.shape[-1]), dtype) if wx is None else \
         jnp.where(jnp.isfinite(wx), wx, 0.0) / D
     phases = [b - a for a, b in zip([0] + bounds, bounds + [settings.iters])]
     segs = []   # (starts with a ρ update?, length); the first segment starts from the initial factor
@@ -874,7 +892,8 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
     y_prev = y
     rho_vec = _rho_vector(rho, is_eq, is_free, settings)
     xs, z, y, y_prev, rho, fbad = _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec,
-                                                      is_eq, is_free, segs, bounds, settings, rhoA=rhoA)
+                                                      is_eq, is_free, segs, bounds, settings, rhoA=rhoA,
+                                                      kpre=kpre)
     flags = flags | jnp.where(fbad, FLAG_FACTOR_FAILED, 0)
 
     # --- primal infeasibility certificate (OSQP is_primal_infeasible, scaled data) ---

@@ -614,18 +614,20 @@ def _mask2(r, c, R, C):
             & (jax.lax.broadcasted_iota(jnp.int32, (R, C), 1) < c))
 
 
-def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=None):
+def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=None, k_out=None, emulate=False):
     """admm._solve_flat's sanitising of P, q, A and admm._ruiz (with its start scaling), for one QP.
     Writes P̄ = c·D P D, q̄ = c·D q, Ā = E A D, D, E, and a stats row [c, inputs finite, ...].
     rho_rows (ρ_eq, ρ_min, big, RHO_TOL): also ρ∘Ā, with the per-row ρ that admm._solve_flat makes
-    from the scaled bounds (admm._rho_vector), from l, u (sanitised, clipped) and the QP's ρ."""
+    from the scaled bounds (admm._rho_vector), from l, u (sanitised, clipped) and the QP's ρ.
+    k_out (precision, σ, max_cond), with rho_rows: instead of P̄ and ρ∘Ā, K0 = P̄ + Āᵀdiag(ρ)Ā (in P̄'s
+    place) with the guard's σ (stats column 2) and dK, as k_call makes them."""
     from jax.experimental.pallas import triton as plt
 
     if rho_rows is None:
         P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref = refs
     else:
         (P_ref, q_ref, A_ref, d0_ref, e0_ref, c0_ref, l_ref, u_ref, r_ref,
-         Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref, Ar_ref) = refs
+         Ps_ref, qs_ref, As_ref, d_ref, e_ref, st_ref, Ar_ref) = refs     # Ar_ref: ρ∘Ā, or dK (k_out)
 
     N, M = q_ref.shape[-1], e0_ref.shape[-1]
     iN = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
@@ -656,9 +658,12 @@ def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=No
         D, E, c = ones_N, ones_M, jnp.max(ones_N)
 
     D, E, c = _ruiz_tiles(P, A, q, D, E, c, iters, n)
-    plt.store(Ps_ref, P * (c * D[:, None] * D[None, :]), mask=mP)
+    Pb = P * (c * D[:, None] * D[None, :])
+    if k_out is None:
+        plt.store(Ps_ref, Pb, mask=mP)
     As = A * (E[:, None] * D[None, :])
     plt.store(As_ref, As, mask=_mask2(m_out, n, M, N))   # m_out > m: zero rows
+    sig = 0.0
     if rho_rows is not None:
         # admm._solve_flat's ls, us, is_free, is_eq and admm._rho_vector, op for op (same rounding)
         rho_eq, rho_min, big, tol = rho_rows
@@ -671,15 +676,21 @@ def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=No
         is_eq = (us - ls < tol) & ~is_free
         rho = jnp.max(r_ref[...])                      # the wrapper broadcasts ρ over the row
         rv = jnp.where(is_free, rho_min, jnp.where(is_eq, rho_eq * rho, rho))
-        plt.store(Ar_ref, As * rv[:, None], mask=_mask2(m_out, n, M, N))
+        if k_out is None:
+            plt.store(Ar_ref, As * rv[:, None], mask=_mask2(m_out, n, M, N))
+        else:
+            precision, sigma, max_cond = k_out
+            K, sig, dK = _k_guarded(Pb + _dot_p(As, As * rv[:, None], 0, 0, precision, emulate), sigma, max_cond)
+            plt.store(Ps_ref, K, mask=mP)
+            plt.store(Ar_ref, dK, mask=iN < n)
     plt.store(qs_ref, q * (c * D), mask=iN < n)
     plt.store(d_ref, D, mask=iN < n)
     plt.store(e_ref, E, mask=iM < m)
     iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
-    st_ref[...] = jnp.where(iS == 0, c, jnp.where(iS == 1, fin_in.astype(jnp.float32), 0.0))
+    st_ref[...] = jnp.where(iS == 0, c, jnp.where(iS == 1, fin_in.astype(jnp.float32), jnp.where(iS == 2, sig, 0.0)))
 
 
-def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=False, rho_rows=None):
+def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=False, rho_rows=None, k_out=None):
     """The scale kernel on flat float32 batches P (B,n,n), q (B,n), A (B,m,n); `start` None or
     (D0 (B,n), E0 (B,m), c0 (B,)) as admm._ruiz takes it. Returns (P̄, q̄, Ā, D, E, c, finite):
     admm._ruiz's outputs on admm._solve_flat's sanitised P, q, A (non-finite entries set to 0,
@@ -689,7 +700,10 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=Fals
     pad_rows: Ā comes out (B, M, n), its rows past m zero (M: the loop kernel's tile height).
     rho_rows: None, or (l, u, ρ (B,), ρ_eq scale, ρ_min, inf_bound, RHO_TOL) with l, u (B, m) as
     admm._solve_flat has sanitised and clipped them: then ρ∘Ā (shaped as Ā) is returned last, for
-    K's gemm (admm._k_matrix), with ρ per row as admm._rho_vector makes it."""
+    K's gemm (admm._k_matrix), with ρ per row as admm._rho_vector makes it.
+    k_out: None, or (precision, σ, max_cond) with rho_rows (QPSettings.factor_k_in_scale): then the
+    kernel makes admm._k_matrix's K0 = P̄ + Āᵀdiag(ρ)Ā, σ and dK itself (as k_call, with `precision`'s
+    dots) and returns (K0, q̄, Ā, D, E, c, finite, σ, dK): K0 in P̄'s place, P̄ and ρ∘Ā not written."""
     from jax.experimental import pallas as pl
 
     Bn, n = q.shape
@@ -700,17 +714,24 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=Fals
         d0, e0, c0 = jnp.ones((Bn, n), f32), jnp.ones((Bn, m), f32), jnp.ones((Bn,), f32)
     else:
         d0, e0, c0 = (jnp.broadcast_to(jnp.asarray(v, f32), s) for v, s in zip(start, ((Bn, n), (Bn, m), (Bn,))))
-    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    if k_out is not None and rho_rows is None:
+        raise ValueError("scale_call: k_out needs rho_rows (the per-row ρ of K0)")
+    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS if k_out is None else _SCALE_K_WARPS[k_out[0]], interpret)
     rows_out = M if pad_rows else m
-    consts, extra_in, extra_specs, extra_out = None, (), [], ()
+    consts, extra_in, extra_specs, extra_out, extra_ospec = None, (), [], (), ()
     if rho_rows is not None:
         l, u, rho, rho_eq, rho_min, big, tol = rho_rows
         consts = (float(rho_eq), float(rho_min), float(big), float(tol))
         extra_in = (l.astype(f32), u.astype(f32), jnp.broadcast_to(rho.astype(f32)[:, None], (Bn, _NSTAT)))
         extra_specs = [vec(M), vec(M), vec(_NSTAT)]
-        extra_out = (jax.ShapeDtypeStruct((Bn, rows_out, n), f32),)
+        if k_out is None:
+            extra_out, extra_ospec = (jax.ShapeDtypeStruct((Bn, rows_out, n), f32),), (mat(M, N),)
+        else:
+            extra_out, extra_ospec = (jax.ShapeDtypeStruct((Bn, n), f32),), (vec(N),)
+    kout = None if k_out is None else (k_out[0], float(k_out[1]), float(k_out[2]))
     kernel = functools.partial(_scale_kernel, n=n, m=m, iters=int(iters), has_start=start is not None,
-                               p_symmetric=bool(p_symmetric), m_out=rows_out, rho_rows=consts)
+                               p_symmetric=bool(p_symmetric), m_out=rows_out, rho_rows=consts, k_out=kout,
+                               emulate=bool(interpret))
     outs = pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((Bn, n, n), f32), jax.ShapeDtypeStruct((Bn, n), f32),
@@ -718,13 +739,15 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=Fals
                    jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, _NSTAT), f32)) + extra_out,
         grid=(Bn,),
         in_specs=[mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)] + extra_specs,
-        out_specs=(mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)) + ((mat(M, N),) if extra_out else ()),
+        out_specs=(mat(N, N), vec(N), mat(M, N), vec(N), vec(M), vec(_NSTAT)) + extra_ospec,
         interpret=interpret,
         name="mjx_loco_qp_scale",
         **kw,
     )(P.astype(f32), q.astype(f32), A.astype(f32), d0, e0, jnp.broadcast_to(c0[:, None], (Bn, _NSTAT)), *extra_in)
     Ps, qs, As, D, E, st = outs[:6]
     res = (Ps, qs, As, D, E, st[:, 0], st[:, 1] > 0.5)
+    if k_out is not None:
+        return res + (st[:, 2], outs[6])
     return res + tuple(outs[6:])
 
 
@@ -958,6 +981,11 @@ def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None):
 GEMM_PRECISIONS = ("ieee", "x3")
 _K_WARPS = {"ieee": 8, "x3": 8}
 _GRAM_WARPS = {"ieee": 8, "x3": 4}
+# The scale kernel with K0 made in it (scale_call's k_out, QPSettings.factor_k_in_scale): ptxas
+# (sm_90a) gave it 136 registers at 8 warps with 3xTF32 dots, 115 with IEEE ones, none spilled; at
+# 4 warps 254 (3xTF32) and, with IEEE dots, 32 registers and a 7.5 kB stack, the spilling that made
+# session 30's K-in-the-scale-kernel 3.6x slower (BENCHMARKS.md). The plain scale kernel: 168 at 4.
+_SCALE_K_WARPS = {"ieee": 8, "x3": 8}
 
 
 def _tf32_split(a):
@@ -987,6 +1015,17 @@ def _dot_p(a, b, ca, cb, precision, emulate):
     return dot(ah, bl, ie) + dot(al, bh, ie) + dot(ah, bh, ie)
 
 
+def _k_guarded(K, sigma, max_cond):
+    """In a kernel, on a K0 tile (zero past n): admm._k_matrix's guard, op for op: σ ≥ ‖K0‖∞ / max_cond,
+    dK = √|diag K0 + σ| (≥ √σ). Returns (K0, σ, dK)."""
+    N = K.shape[-1]
+    sig = jnp.maximum(sigma, jnp.max(jnp.sum(jnp.abs(K), axis=1)) / max_cond)
+    sig = jnp.where(_fin(sig), sig, sigma)
+    eye = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0) == jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.sum(jnp.where(eye, K, 0.0), axis=1) + sig), sig))
+    return K, sig, jnp.where(_fin(dK), dK, 1.0)
+
+
 def _k_kernel(P_ref, A_ref, r_ref, K_ref, dK_ref, st_ref, *, n, m, rows, sigma, max_cond, precision, emulate):
     from jax.experimental.pallas import triton as plt
 
@@ -996,13 +1035,7 @@ def _k_kernel(P_ref, A_ref, r_ref, K_ref, dK_ref, st_ref, *, n, m, rows, sigma, 
     P = plt.load(P_ref, mask=_mask2(n, n, N, N), other=0.0)
     A = plt.load(A_ref, mask=_mask2(rows, n, M, N), other=0.0)
     r = plt.load(r_ref, mask=iM < m, other=1.0)        # rows past m: ρ = 1 on zero rows of Ā (admm._factor)
-    K = P + _dot_p(A, A * r[:, None], 0, 0, precision, emulate)
-    # admm._k_matrix's guard, op for op: σ ≥ ‖K0‖∞ / max_cond, dK = √|diag K0 + σ| (≥ √σ)
-    sig = jnp.maximum(sigma, jnp.max(jnp.sum(jnp.abs(K), axis=1)) / max_cond)
-    sig = jnp.where(_fin(sig), sig, sigma)
-    eye = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0) == jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
-    dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.sum(jnp.where(eye, K, 0.0), axis=1) + sig), sig))
-    dK = jnp.where(_fin(dK), dK, 1.0)
+    K, sig, dK = _k_guarded(P + _dot_p(A, A * r[:, None], 0, 0, precision, emulate), sigma, max_cond)
     plt.store(K_ref, K, mask=_mask2(n, n, N, N))
     plt.store(dK_ref, dK, mask=iN < n)
     iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
