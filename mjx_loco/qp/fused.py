@@ -680,7 +680,8 @@ def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=No
             plt.store(Ar_ref, As * rv[:, None], mask=_mask2(m_out, n, M, N))
         else:
             precision, sigma, max_cond = k_out
-            K, sig, dK = _k_guarded(Pb + _dot_p(As, As * rv[:, None], 0, 0, precision, emulate), sigma, max_cond)
+            K = Pb + _dot_p(As, As * rv[:, None], 0, 0, precision, emulate)
+            sig, dK = _k_guard(K, sigma, max_cond)
             plt.store(Ps_ref, K, mask=mP)
             plt.store(Ar_ref, dK, mask=iN < n)
     plt.store(qs_ref, q * (c * D), mask=iN < n)
@@ -1015,15 +1016,15 @@ def _dot_p(a, b, ca, cb, precision, emulate):
     return dot(ah, bl, ie) + dot(al, bh, ie) + dot(ah, bh, ie)
 
 
-def _k_guarded(K, sigma, max_cond):
+def _k_guard(K, sigma, max_cond):
     """In a kernel, on a K0 tile (zero past n): admm._k_matrix's guard, op for op: σ ≥ ‖K0‖∞ / max_cond,
-    dK = √|diag K0 + σ| (≥ √σ). Returns (K0, σ, dK)."""
+    dK = √|diag K0 + σ| (≥ √σ). Returns (σ, dK)."""
     N = K.shape[-1]
     sig = jnp.maximum(sigma, jnp.max(jnp.sum(jnp.abs(K), axis=1)) / max_cond)
     sig = jnp.where(_fin(sig), sig, sigma)
     eye = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0) == jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
     dK = jnp.sqrt(jnp.maximum(jnp.abs(jnp.sum(jnp.where(eye, K, 0.0), axis=1) + sig), sig))
-    return K, sig, jnp.where(_fin(dK), dK, 1.0)
+    return sig, jnp.where(_fin(dK), dK, 1.0)
 
 
 def _k_kernel(P_ref, A_ref, r_ref, K_ref, dK_ref, st_ref, *, n, m, rows, sigma, max_cond, precision, emulate):
@@ -1035,14 +1036,15 @@ def _k_kernel(P_ref, A_ref, r_ref, K_ref, dK_ref, st_ref, *, n, m, rows, sigma, 
     P = plt.load(P_ref, mask=_mask2(n, n, N, N), other=0.0)
     A = plt.load(A_ref, mask=_mask2(rows, n, M, N), other=0.0)
     r = plt.load(r_ref, mask=iM < m, other=1.0)        # rows past m: ρ = 1 on zero rows of Ā (admm._factor)
-    K, sig, dK = _k_guarded(P + _dot_p(A, A * r[:, None], 0, 0, precision, emulate), sigma, max_cond)
+    K = P + _dot_p(A, A * r[:, None], 0, 0, precision, emulate)
+    sig, dK = _k_guard(K, sigma, max_cond)
     plt.store(K_ref, K, mask=_mask2(n, n, N, N))
     plt.store(dK_ref, dK, mask=iN < n)
     iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
     st_ref[...] = jnp.where(iS == 0, sig, 0.0)
 
 
-def k_call(P, A, rho, sigma, max_cond, precision="ieee", interpret=None, warps=None):
+def k_call(P, A, rho, sigma, max_cond, precision="ieee", interpret=None):
     """admm._k_matrix as one kernel per QP: (K0 (B,n,n), σ (B,), dK (B,n)) from P̄ (B,n,n), Ā (B,rows,n)
     (rows ≥ m: zero rows past m, fused.scale_call's pad_rows) and ρ per row (B,m). `precision`
     "ieee" (float32 FMA) or "x3" (3xTF32 on the tensor cores; emulated when interpreted)."""
@@ -1052,7 +1054,7 @@ def k_call(P, A, rho, sigma, max_cond, precision="ieee", interpret=None, warps=N
     rows, m = A.shape[-2], rho.shape[-1]
     N, M = _pow2(n), _pow2(rows)
     f32 = jnp.float32
-    interpret, vec, mat, kw = _program_specs(warps or _K_WARPS[precision], interpret)
+    interpret, vec, mat, kw = _program_specs(_K_WARPS[precision], interpret)
     kernel = functools.partial(_k_kernel, n=n, m=m, rows=rows, sigma=float(sigma), max_cond=float(max_cond),
                                precision=precision, emulate=bool(interpret))
     K, dK, st = pl.pallas_call(
@@ -1076,14 +1078,14 @@ def _gram_kernel(L_ref, A_ref, Bt_ref, S_ref, *, n, rows, precision, emulate):
     L = plt.load(L_ref, mask=_mask2(n, n, N, N), other=0.0)
     A = plt.load(A_ref, mask=_mask2(rows, n, M, N), other=0.0)
     # Bt = L⁻¹Āᵀ, then S = Btᵀ Bt. ptxas (sm_90a, IEEE, 8 warps): 80 registers in this form, against
-    # 255 and spills for C = Ā L⁻ᵀ, S = C Cᵀ with Bt = Cᵀ stored (experiments/triton_offline.py).
+    # 255 and spills for C = Ā L⁻ᵀ, S = C Cᵀ with Bt = Cᵀ stored (docs/bench/cpu-s34/screen_variants.py).
     Bt = _dot_p(L, A, 1, 1, precision, emulate)
     S = _dot_p(Bt, Bt, 0, 0, precision, emulate)
     plt.store(Bt_ref, Bt, mask=_mask2(n, rows, N, M))
     plt.store(S_ref, S, mask=_mask2(rows, rows, M, M))
 
 
-def gram_call(L, A, precision="ieee", interpret=None, warps=None):
+def gram_call(L, A, precision="ieee", interpret=None):
     """admm._factor's Bt = L⁻¹Āᵀ (B,n,rows) and S = Btᵀ Bt (B,rows,rows) as one kernel per QP, from
     L⁻¹ (B,n,c), c ≥ n (columns past n, as in _Factor.Lp, are not read), and Ā (B,rows,n)."""
     from jax.experimental import pallas as pl
@@ -1092,7 +1094,7 @@ def gram_call(L, A, precision="ieee", interpret=None, warps=None):
     rows = A.shape[-2]
     N, M = _pow2(n), _pow2(rows)
     f32 = jnp.float32
-    interpret, vec, mat, kw = _program_specs(warps or _GRAM_WARPS[precision], interpret)
+    interpret, vec, mat, kw = _program_specs(_GRAM_WARPS[precision], interpret)
     kernel = functools.partial(_gram_kernel, n=n, rows=rows, precision=precision, emulate=bool(interpret))
     return pl.pallas_call(
         kernel,
