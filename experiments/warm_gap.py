@@ -60,8 +60,8 @@ def controller_settings(loop: str, passes: str | None = None, variant: str | Non
 
 
 def parse_variant(variant: str | None) -> dict:
-    """--variants' "field=value+field=value" as QPSettings keywords (string fields, and bool ones
-    as true / false)."""
+    """--variants' "field=value+field=value" as QPSettings keywords (string fields, bool ones as
+    true / false, int ones as integers)."""
     if not variant:
         return {}
     default = admm.QPSettings()
@@ -73,9 +73,12 @@ def parse_variant(variant: str | None) -> dict:
             kw[k] = v == "true"
         elif isinstance(cur, str):
             kw[k] = v
+        elif isinstance(cur, int) and not isinstance(cur, bool) and v.lstrip("-").isdigit():
+            kw[k] = int(v)
         else:
-            raise SystemExit(f"--variants: {item!r} is not field=value with a string field of QPSettings, or a "
-                             f"bool one = true|false (e.g. factor_gemms=pallas, factor_k_in_scale=true)")
+            raise SystemExit(f"--variants: {item!r} is not field=value with a string field of QPSettings, a "
+                             f"bool one = true|false or an int one = an integer (e.g. factor_gemms=pallas, "
+                             f"factor_k_in_scale=true, pallas_warps=4)")
     return kw
 
 

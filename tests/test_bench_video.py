@@ -144,3 +144,17 @@ def test_video_gl_errors_are_one_line(tmp_path):
     assert p.returncode == 2 and len(lines) == 1, p.stderr[-2000:]
     assert lines[0].startswith("error: no OpenGL backend for mujoco.Renderer: MUJOCO_GL=glfw failed")
     assert not (tmp_path / "b").exists()
+
+
+def test_env_variant_reaches_the_env_config():
+    """experiments/env_variant.py (the env side of a QPSettings A/B): the variant is in EnvConfig's QP
+    settings before bench.env parses its own arguments (`-- --help` stops there), and a bad variant
+    is a one-line error with a non-zero exit."""
+    p = _run(["experiments/env_variant.py", "--variant", "factor_gemms=pallas_x3_gram+pallas_warps=4", "--",
+              "--help"], timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "env_variant: controller_qp_settings with {'factor_gemms': 'pallas_x3_gram', 'pallas_warps': 4}" in p.stdout
+    assert "python -m mjx_loco.bench.env" in p.stdout
+    p = _run(["experiments/env_variant.py", "--variant", "factor_k_in_scale=true", "--", "--help"], timeout=300)
+    assert p.returncode != 0
+    assert "--variant 'factor_k_in_scale=true': QPSettings.factor_k_in_scale=True makes K0" in p.stderr

@@ -605,8 +605,12 @@ def test_warm_gap_probe_runs(tmp_path):
     assert set(res["alternate"]) == {"xla/factor_gemms=xla", "xla/factor_gemms=pallas+factor_top=xla"}
     with pytest.raises(SystemExit, match="--variants: 'factor_gemms=gpu': QPSettings.factor_gemms='gpu'; allowed"):
         warm_gap.main(["--variants", "factor_gemms=gpu"])
-    with pytest.raises(SystemExit, match="--variants: 'iters=3' is not field=value with a string field"):
-        warm_gap.main(["--variants", "iters=3"])
+    with pytest.raises(SystemExit, match="--variants: 'iters=three' is not field=value with a string field"):
+        warm_gap.main(["--variants", "iters=three"])
+    with pytest.raises(SystemExit, match="--variants: 'pallas_warps=3': QPSettings.pallas_warps=3; allowed"):
+        warm_gap.main(["--variants", "pallas_warps=3"])
+    assert warm_gap.parse_variant("pallas_warps=4+factor_gemms=pallas_x3_gram") == {
+        "pallas_warps": 4, "factor_gemms": "pallas_x3_gram"}
     with pytest.raises(SystemExit, match="--variants: 'factor_k_in_scale=1' is not field=value"):
         warm_gap.main(["--variants", "factor_k_in_scale=1"])
     assert warm_gap.parse_variant("factor_gemms=pallas_x3+factor_k_in_scale=true") == {

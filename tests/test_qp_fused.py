@@ -19,7 +19,7 @@ import jax
 from mjx_loco.common import UsageError
 from mjx_loco.qp import (FLAG_BOUNDS_INVERTED, FLAG_FACTOR_FAILED, FLAG_NONFINITE_INPUT, FLAG_PRIMAL_INFEASIBLE,
                          FLAGS_FAILED, QPSettings, QPWarmStart, solve)
-from mjx_loco.qp import fused
+from mjx_loco.qp import admm, fused
 
 ITERS = 30
 PAL = QPSettings.warm(ITERS, backend="pallas", prox_every=10)
@@ -740,18 +740,19 @@ def test_controller_solve_with_the_gemm_kernels():
     factor_k_in_scale), and the solution is factor_gemms="xla"'s to float32 rounding (3xTF32: to
     its rounding), with the same flags, also where a factor fails."""
     arrs, warm, base = _gpu_program_ms()
+    base = dataclasses.replace(base, factor_gemms="xla")
     a = solve(*arrs, base, warm=warm)
     ok = [0, 1, 3]
     scale = np.maximum(1.0, np.abs(np.asarray(a.x)[ok]).max(-1))
     # With K0 in the scale kernel the tolerance is float32 rounding amplified by K's conditioning:
     # its K0 agrees with k_call's to ~1e-8 relative on these QPs (n 50), and L⁻¹ moves by ~1e-4.
     for gemms, kis, tol in (("pallas", False, 1e-4), ("pallas_x3", False, 1e-3), ("pallas", True, 1e-3),
-                            ("pallas_x3", True, 1e-3)):
+                            ("pallas_x3", True, 1e-3), ("pallas_x3_gram", False, 1e-3)):
         st = dataclasses.replace(base, factor_gemms=gemms, factor_k_in_scale=kis).validate()
         text = str(jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs))
         for name in ("mjx_loco_qp_gram", "mjx_loco_qp_chol_top_b", "mjx_loco_qp_loop"):
             assert name in text, (gemms, name)
-        assert ("mjx_loco_qp_k" in text) == (not kis), (gemms, kis)
+        assert ("mjx_loco_qp_k" in text) == (not kis and gemms != "pallas_x3_gram"), (gemms, kis)
         k = solve(*arrs, st, warm=warm)
         np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
         assert np.asarray(k.flags)[2] & FLAG_FACTOR_FAILED
@@ -797,10 +798,18 @@ def test_scale_kernel_makes_k0(precision, tol):
 
 
 def test_gemm_kernels_selection_and_errors():
-    with pytest.raises(UsageError, match="QPSettings.factor_gemms='gpu'; allowed: xla, pallas, pallas_x3"):
+    with pytest.raises(UsageError, match="QPSettings.factor_gemms='gpu'; allowed: xla, pallas, pallas_x3, "
+                                         "pallas_x3_gram, auto"):
         QPSettings.warm(factor_gemms="gpu").validate()
-    with pytest.raises(UsageError, match="factor_k_in_scale=True makes K0 with factor_gemms' kernel dots"):
-        QPSettings.warm(factor_k_in_scale=True).validate()
+    for g in ("xla", "auto", "pallas_x3_gram"):
+        with pytest.raises(UsageError, match=f"factor_k_in_scale=True makes K0 with factor_gemms' kernel dots; "
+                                             f"got factor_gemms='{g}'"):
+            QPSettings.warm(factor_k_in_scale=True, factor_gemms=g).validate()
+    # "auto" is the kernels' pallas_x3_gram on a GPU in float32 and XLA's products elsewhere (here)
+    assert admm._gemms_mode(QPSettings.warm(factor_gemms="auto"), np.float32) == (
+        ("xla", "x3") if jax.default_backend() == "gpu" else ("xla", "xla"))
+    assert admm._gemms_mode(QPSettings.warm(factor_gemms="auto"), np.float64) == ("xla", "xla")
+    assert admm._gemms_mode(QPSettings.warm(factor_gemms="pallas_x3_gram"), np.float32) == ("xla", "x3")
     arrs = _f32(_random_qps(np.random.default_rng(6), 2, 20, 30))
     # with trsm (the CPU's triangular) only K0 is the kernel's: L⁻¹Āᵀ comes from the solve
     st = QPSettings.warm(ITERS, prox_every=10, factor_gemms="pallas")

@@ -109,8 +109,9 @@ def _parse(argv):
                    help="QPSettings.factor_top for the warm settings (speed only; default: the settings' own: "
                         "auto = the top level of blocked_chol as two Pallas kernels on a GPU)")
     p.add_argument("--factor-gemms", default=None, choices=FACTOR_GEMMS,
-                   help="QPSettings.factor_gemms for the warm settings (default: the settings' own, xla): K0, "
-                        "L⁻¹Āᵀ and S as per-QP kernels, IEEE float32 (pallas) or 3xTF32 (pallas_x3) dots")
+                   help="QPSettings.factor_gemms for the warm settings (default: the settings' own, auto = "
+                        "pallas_x3_gram on a GPU): K0, L⁻¹Āᵀ and S as per-QP kernels, IEEE float32 (pallas) or "
+                        "3xTF32 (pallas_x3) dots, or L⁻¹Āᵀ and S alone (pallas_x3_gram)")
     p.add_argument("--factor-k-in-scale", action="store_true",
                    help="QPSettings.factor_k_in_scale for the warm settings (with --factor-gemms pallas or "
                         "pallas_x3): K0 made in the scale kernel where it runs for the loop kernel")

@@ -768,8 +768,19 @@ def controller_qp_settings(iters: int = 50, **kw):
       (bench.qp, one run, warps 1-16 with and without the pairs); the closed-chain env at 1024 /
       4096 / 8192 envs 0.800 / 0.757 / 0.708 of bare physics against 0.776 / 0.691 / 0.677
       (a second run: 4096 0.726, 8192 0.721). On the CPU neither changes
-      anything (XLA's loop, where "symmetric" is einsum). `backend="pallas"` (the fused kernel) takes no start scaling, so
-    QPSettings.with_backend restores 10 steps for it. The tick solve (first ms after each policy
+      anything (XLA's loop, where "symmetric" is einsum).
+    - `pallas_warps=1` (session 35; it was 2 since session 10): the loop kernel as one warp per
+      program. ptxas (experiments/triton_offline.py --kernels fused_loop) gives it 193 registers
+      and no spills, and its loop body has 2 barriers against 6 at 2 warps. On an H100, 16384 QPs,
+      alternated in one process: 2.341 -> 2.225 ms streamed, the loop kernel 687 -> 561 µs in the
+      trace. bench.qp's controller row went to 6.69M QPs/s streamed, with the same accuracy. The
+      closed-chain env at 4096 envs went from 0.763 to 0.769 of bare physics (one run each, one
+      machine), with the same closed-loop residuals (BENCHMARKS.md, session 35). Session 10's sweep
+      had found 2 best, but that was on a loop kernel that later sessions rewrote.
+    - `factor_gemms="auto"` (session 35): on a GPU, L⁻¹Āᵀ and S come from one per-QP kernel with
+      3xTF32 dots (qp/fused.py gram_call), while K stays XLA's. On an H100, 16384 QPs: 2.439 ->
+      2.349 ms streamed, alternated in one process (BENCHMARKS.md, session 35).
+    `backend="pallas"` (the fused kernel) takes no start scaling, so QPSettings.with_backend restores 10 steps for it. The tick solve (first ms after each policy
     tick, EnvConfig.qp_tick) keeps OSQP's 10 steps from the identity: tick_qp_settings."""
     from mjx_loco.qp import QPSettings
     kw.setdefault("polish_rounds", 0)
@@ -777,13 +788,14 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("warm_scaling", True)
     kw.setdefault("triangular", "auto")
     kw.setdefault("loop", "auto")
-    kw.setdefault("pallas_warps", 2)
+    kw.setdefault("pallas_warps", 1)        # the loop kernel at one warp (session 35; 2 since session 10)
     kw.setdefault("matvec", "symmetric")
     kw.setdefault("p_symmetric", True)      # build_qp's P is symmetric by construction (session 28)
     kw.setdefault("scale", "auto")          # the sanitising and Ruiz step as one kernel on a GPU (session 29)
     kw.setdefault("residuals", "auto")      # the residuals as one kernel on a GPU (session 29)
     kw.setdefault("factor_products", "reduce")   # blocked_chol's products as XLA fusions (session 32)
     kw.setdefault("factor_top", "auto")      # blocked_chol's top level as two kernels on a GPU (session 33)
+    kw.setdefault("factor_gemms", "auto")    # L⁻¹Āᵀ and S as one 3xTF32 kernel on a GPU (session 35)
     return QPSettings.warm(iters, **kw)
 
 

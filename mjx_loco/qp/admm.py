@@ -89,7 +89,7 @@ SCALES = ("xla", "pallas", "auto")         # QPSettings.scale
 MATVECS = ("einsum", "reduce", "symmetric")   # QPSettings.matvec
 FACTOR_PRODUCTS = ("einsum", "reduce")        # QPSettings.factor_products
 FACTOR_TOPS = ("xla", "pallas", "auto")       # QPSettings.factor_top
-FACTOR_GEMMS = ("xla", "pallas", "pallas_x3")  # QPSettings.factor_gemms
+FACTOR_GEMMS = ("xla", "pallas", "pallas_x3", "pallas_x3_gram", "auto")  # QPSettings.factor_gemms
 
 @dataclasses.dataclass(frozen=True)
 class QPSettings:
@@ -190,14 +190,22 @@ class QPSettings:
     # with IEEE float32 dots ("pallas") or 3xTF32 dots on the tensor cores ("pallas_x3"; emulated in
     # float32 off the GPU). L⁻¹Āᵀ and S by the kernel only with triangular "blocked" or
     # "blocked_chol" (trsm makes L⁻¹Āᵀ in its solve). Float32 only; interpreted off the GPU.
-    # Session 34 wrote them after a CPU screen (qp/fused.py, BENCHMARKS.md); they have NOT been timed
-    # on a GPU, so nothing uses them by default and the controller keeps "xla".
+    # "pallas_x3_gram": L⁻¹Āᵀ and S by the 3xTF32 kernel, K0 by XLA (cuBLAS, with diag(ρ)Ā from the
+    # scale kernel). "auto": pallas_x3_gram on a GPU in float32, xla elsewhere.
+    # Why (H100, session 35, 16384 controller QPs, one process, alternated): pallas 12.28 ms and
+    # pallas_x3 2.388 against xla 2.421 streamed; in pallas_x3's trace the K kernel took 422 µs
+    # against XLA's 311 (gemm 204 + K0 fusion 107), the Gram kernel 324 against cuBLAS's 407
+    # (238 + 169). Hence this mode: K stays XLA's and only the Gram products move. Timed in a second
+    # call: 2.349 ms against 2.439 for xla and 2.372 for pallas_x3, alternated in one process. The
+    # solver's default stays "xla"; the controller uses "auto" (BENCHMARKS.md, session 35).
     factor_gemms: str = "xla"
     # With factor_gemms "pallas" or "pallas_x3", and the scale kernel running for the loop kernel
     # (Ā padded to its tile: QPSettings.scale/loop/residuals on the kernels, iters > 0, no polishing):
     # True makes K0, σ and dK inside the scale kernel (fused.scale_call's k_out, 8 warps) instead of
     # in k_call, so P̄ is never written and read back. Elsewhere K0 comes from k_call. Session 34,
-    # after a ptxas screen (136 registers at 8 warps with 3xTF32 dots); NOT timed on a GPU.
+    # after a ptxas screen (136 registers at 8 warps with 3xTF32 dots). Timed on an H100 in session 35
+    # (16384 controller QPs, alternated in one process): 2.440 ms streamed against 2.388 for pallas_x3
+    # without it, and 13.34 against 12.28 with pallas; slower both ways, so nothing sets it.
     factor_k_in_scale: bool = False
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
@@ -308,9 +316,9 @@ class QPSettings:
             bad(f"QPSettings.factor_top={self.factor_top!r}; allowed: {', '.join(FACTOR_TOPS)}")
         if self.factor_gemms not in FACTOR_GEMMS:
             bad(f"QPSettings.factor_gemms={self.factor_gemms!r}; allowed: {', '.join(FACTOR_GEMMS)}")
-        if self.factor_k_in_scale and self.factor_gemms == "xla":
-            bad("QPSettings.factor_k_in_scale=True makes K0 with factor_gemms' kernel dots; got factor_gemms='xla' "
-                "(use 'pallas' or 'pallas_x3')")
+        if self.factor_k_in_scale and self.factor_gemms not in ("pallas", "pallas_x3"):
+            bad(f"QPSettings.factor_k_in_scale=True makes K0 with factor_gemms' kernel dots; got factor_gemms="
+                f"{self.factor_gemms!r} (use 'pallas' or 'pallas_x3')")
         if self.factor_top == "pallas" and self.triangular != "blocked_chol":
             bad(f"QPSettings.factor_top='pallas' is the top level of triangular='blocked_chol'; got "
                 f"triangular={self.triangular!r} (use factor_top='auto', which follows triangular='auto')")
@@ -622,7 +630,8 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     top: QPSettings.factor_top, resolved ("xla" or "pallas"; used with triangular "blocked_chol").
     linv_cols: with top "pallas", also L⁻¹ with zero columns up to this width (_Factor.Lp, the loop
     kernel's tile). rhoA: diag(ρ)A, from the scale kernel (_k_matrix). gemms: QPSettings.factor_gemms
-    resolved to "xla", "ieee" or "x3" (qp/fused.py k_call and, with a blocked triangular, gram_call).
+    resolved (_gemms_mode) to a pair, K0's and the Gram products', each "xla", "ieee" or "x3" (qp/fused.py
+    k_call and, with a blocked triangular, gram_call), or one of those for both.
     kpre: (K0, σ, dK) already made (the scale kernel's k_out), or None; P is then not read.
     """
     n = q.shape[-1]
@@ -631,7 +640,8 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     if A.shape[-2] > rho_vec.shape[-1]:
         # Ā's zero rows past m (fused.scale_call's pad_rows): L⁻¹Āᵀ and S come out padded; any ρ
         rho_vec = jnp.pad(rho_vec, ((0, 0), (0, A.shape[-2] - rho_vec.shape[-1])), constant_values=1.0)
-    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, gemms) if kpre is None else kpre
+    kg, gg = gemms if isinstance(gemms, tuple) else (gemms, gemms)
+    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, kg) if kpre is None else kpre
     m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
@@ -659,10 +669,10 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     if triangular in ("blocked", "blocked_chol"):
         if triangular == "blocked":
             Linv = tri_inv_blocked(L, products=products)
-        if gemms != "xla":
+        if gg != "xla":
             from mjx_loco.qp import fused
             # from the padded copy when there is one: its rows are 16-byte aligned (see chol_top_assemble)
-            Bt, S = fused.gram_call(Linv if Lp is None else Lp, A, precision=gemms)
+            Bt, S = fused.gram_call(Linv if Lp is None else Lp, A, precision=gg)
         else:
             Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
     else:   # one triangular solve for [A^T, I]
@@ -670,7 +680,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
         W = jax.scipy.linalg.solve_triangular(L, rhs, lower=True)
         Bt, Linv = W[..., :m], W[..., m:]
     b = _mv(Linv, q - sig[:, None] * xc)
-    if gemms == "xla" or triangular not in ("blocked", "blocked_chol"):
+    if gg == "xla" or triangular not in ("blocked", "blocked_chol"):
         S = jnp.einsum("bki,bkj->bij", Bt, Bt, precision=HIGHEST)
     cvec = -_mtv(Bt, b)
     return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad, Lp=Lp)
@@ -842,10 +852,11 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         # per-row ρ made as below (_rho_vector on the scaled bounds): one XLA pass fewer (_k_matrix)
         # (not with QPSettings.factor_gemms' K kernel, which scales Ā's rows by ρ itself). With
         # QPSettings.factor_k_in_scale the kernel makes K0, σ and dK from them instead (k_out).
-        k_out = ((_gemms_mode(settings, dtype), settings.sigma, _max_cond(settings, dtype))
+        k_gemms = _gemms_mode(settings, dtype)[0]
+        k_out = ((k_gemms, settings.sigma, _max_cond(settings, dtype))
                  if pad_rows and settings.factor_k_in_scale else None)
         rho_rows = ((l, u, rho, settings.rho_eq_scale, settings.rho_min, settings.inf_bound, RHO_TOL)
-                    if pad_rows and (settings.factor_gemms == "xla" or k_out) else None)
+                    if pad_rows and (k_gemms == "xla" or k_out) else None)
         Ps, qs, As, D, E, cs, fin_pqa, *rA = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
                                                               settings.p_symmetric, pad_rows=pad_rows,
                                                               rho_rows=rho_rows, k_out=k_out)
@@ -1094,14 +1105,21 @@ def _use_top_kernel(settings, dtype) -> bool:
     return ok and on_gpu() and settings.triangular in ("auto", "blocked_chol")     # auto
 
 
-def _gemms_mode(settings, dtype) -> str:
-    """QPSettings.factor_gemms resolved for admm._factor: "xla", or the kernels' dots "ieee" / "x3"."""
-    if settings.factor_gemms == "xla":
-        return "xla"
+def _gemms_mode(settings, dtype) -> tuple[str, str]:
+    """QPSettings.factor_gemms resolved for admm._factor: (K0's, the Gram products') each "xla", or
+    the kernels' dots "ieee" / "x3"."""
+    g = settings.factor_gemms
+    if g == "auto":
+        from mjx_loco._compat import on_gpu
+        g = "pallas_x3_gram" if on_gpu() and jnp.dtype(dtype) == jnp.float32 else "xla"
+    if g == "xla":
+        return "xla", "xla"
     if jnp.dtype(dtype) != jnp.float32:
         raise UsageError(f"QPSettings.factor_gemms={settings.factor_gemms!r} needs float32; got dtype "
-                         f"{jnp.dtype(dtype).name}; use factor_gemms='xla'")
-    return "ieee" if settings.factor_gemms == "pallas" else "x3"
+                         f"{jnp.dtype(dtype).name}; use factor_gemms='xla' or 'auto'")
+    if g == "pallas_x3_gram":
+        return "xla", "x3"
+    return ("ieee", "ieee") if g == "pallas" else ("x3", "x3")
 
 
 def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:

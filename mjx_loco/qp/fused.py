@@ -962,7 +962,7 @@ def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None):
 # K0 = P̄ + Āᵀdiag(ρ)Ā with the conditioning guard's σ and dK (k_call), then L⁻¹Āᵀ and
 # S = (L⁻¹Āᵀ)ᵀ(L⁻¹Āᵀ) (gram_call).
 #
-# Why (session 34, a CPU screen; NOT timed on a GPU yet): in session 33's trace of the controller's
+# Why (session 34, a CPU screen): in session 33's trace of the controller's
 # warm solve (H100, 16384 QPs, n 38, m 42) these products take ~0.76 ms of the 2.41 ms of kernels:
 # the cuBLAS gemms of K (204 µs), L⁻¹Āᵀ (238) and S (169), and K = P̄ + gemm with the guard's row
 # sums (107), plus diag(ρ)Ā written by the scale kernel for K's gemm (~47). By bytes moved, one
@@ -978,6 +978,13 @@ def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None):
 # (Gram) registers with none. The 3xTF32 forms: K 130 registers at 8 warps, Gram 130 at 4.
 # Off the GPU (Pallas' interpreter; XLA's CPU dot has no 3xTF32) "pallas_x3" emulates 3xTF32 in
 # float32 (_tf32_split), so the CPU tests see its rounding.
+#
+# Timed on an H100 in session 35 (16384 controller QPs, streamed, alternated in one process;
+# BENCHMARKS.md): "pallas" took 12.28 ms against 2.42 for XLA's products, far off the FMA count, and
+# "pallas_x3" took 2.388. In pallas_x3's trace the K kernel took 422 µs, against XLA's 311 for the
+# gemm and K0's fusion, and the Gram kernel 324 µs, against cuBLAS's 407 for its two gemms. So the
+# controller runs only the Gram kernel ("pallas_x3_gram", through factor_gemms="auto"): 2.349
+# against 2.439 ms for XLA's products.
 
 GEMM_PRECISIONS = ("ieee", "x3")
 _K_WARPS = {"ieee": 8, "x3": 8}
