@@ -838,3 +838,31 @@ def test_gemm_kernels_lower_to_triton(lower_triton, precision):
 
     assert lower_triton(one, [(B, n, n), (B, M, n), (B, M), (B, n, 64), (B, n), (B, 42, n), (B, n), (B, 42),
                               (B, 42), (B, 42)]) == [True, True, True]
+
+
+def test_top_warps_reach_the_top_kernels(monkeypatch):
+    """QPSettings.top_warps: solve passes it to both top-level kernels (a recorded call), and the
+    kernels lower for CUDA with that many warps per program; a bad value is a one-line error."""
+    with pytest.raises(UsageError, match="QPSettings.top_warps=3; allowed: 1, 2, 4, 8, 16, 32"):
+        QPSettings.warm(top_warps=3).validate()
+    seen = []
+    for name in ("chol_top_schur", "chol_top_assemble"):
+        orig = getattr(fused, name)
+
+        def rec(*a, _orig=orig, _name=name, **k):
+            seen.append((_name, k.get("warps")))
+            return _orig(*a, **k)
+        monkeypatch.setattr(fused, name, rec)
+    arrs, warm, st = _gpu_program_ms()
+    solve(*arrs, dataclasses.replace(st, top_warps=2).validate(), warm=warm)
+    assert set(seen) == {("chol_top_schur", 2), ("chol_top_assemble", 2)}
+    monkeypatch.undo()
+    import re
+    import jax.numpy as jnp
+
+    def one(K, X):
+        L, S = fused.chol_top_schur(K, X, interpret=False, warps=2)
+        return fused.chol_top_assemble(X, L, S, jnp.ones((K.shape[0], 38)), cols=64, interpret=False, warps=2)[0][0]
+    args = [jax.ShapeDtypeStruct((3, 38, 38), jnp.float32), jax.ShapeDtypeStruct((3, 19, 19), jnp.float32)]
+    text = jax.jit(one).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert re.findall(r"num_warps = (\d+)", text) == ["2", "2"]

@@ -233,8 +233,15 @@ class QPSettings:
     # 0.86M, 1.08M, 0.78M QPs/s with 4, 8, 16, 32 (experiments/fused_quick.py, docs/bench/h100-s6/).
     # The loop kernel (loop="pallas") holds only S through its iterations and runs best with 2:
     # the controller's setting sets 2 (control.tsid.controller_qp_settings; session 10, bench.qp
-    # loopk-* rows, 2.68M-3.36M QPs/s at 2 warps against 2.31M-2.57M at 16, H100).
+    # loopk-* rows, 2.68M-3.36M QPs/s at 2 warps against 2.31M-2.57M at 16, H100). Since session 35
+    # it sets 1: the loop kernel took 561 against 687 µs per 16384 QPs (BENCHMARKS.md, session 35).
     pallas_warps: int = 16
+    # Triton warps per program of the two top-level kernels (factor_top; speed only). 4 as the scale
+    # and residual kernels. ptxas (sm_90a, n 38) gives kernel A 39 / 71 / 255 registers at 4 / 2 / 1
+    # warps (24 B spilled at 1) and kernel B 72 / 110 / 224. On an H100 (session 35, 16384 controller
+    # QPs, alternated in one process) the warm solve streamed in 2.205 ms at 4 and at 2 warps, and in
+    # 2.219 at 1 (BENCHMARKS.md), so 4 stays.
+    top_warps: int = 4
     # True: P is used as given, not replaced by (P + Pᵀ)/2 (XLA backend). For callers whose P is
     # symmetric by construction (up to rounding), as the controller's is: forming Pᵀ took two
     # transposing passes over P, 158 of the warm solve's 3,895 µs of kernels at 16384 QPs on an
@@ -337,6 +344,8 @@ class QPSettings:
             bad(f"QPSettings.p_symmetric={self.p_symmetric!r}; must be True or False")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
+        if self.top_warps not in (1, 2, 4, 8, 16, 32):
+            bad(f"QPSettings.top_warps={self.top_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
         if self.backend == "pallas":
             from mjx_loco.qp.fused import unsupported_reason
             why = unsupported_reason(self, jnp.float32)
@@ -614,7 +623,7 @@ def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None, gemms="xla"):
 
 
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum", top="xla",
-            linv_cols=None, rhoA=None, gemms="xla", kpre=None):
+            linv_cols=None, rhoA=None, gemms="xla", kpre=None, top_warps=4):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -633,6 +642,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     resolved (_gemms_mode) to a pair, K0's and the Gram products', each "xla", "ieee" or "x3" (qp/fused.py
     k_call and, with a blocked triangular, gram_call), or one of those for both.
     kpre: (K0, σ, dK) already made (the scale kernel's k_out), or None; P is then not read.
+    top_warps: QPSettings.top_warps (the top-level kernels' Triton warps).
     """
     n = q.shape[-1]
     Lp = None
@@ -653,9 +663,9 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
         from mjx_loco.qp import fused
         h = n // 2
         X11 = chol_inv_blocked(K0[..., :h, :h], shift=sig, products=products)
-        L21, Sch = fused.chol_top_schur(K0, X11)
+        L21, Sch = fused.chol_top_schur(K0, X11, warps=top_warps)
         X22 = chol_inv_blocked(Sch, shift=sig, products=products)
-        Ls, bad = fused.chol_top_assemble(X11, L21, X22, dK, cols=linv_cols)
+        Ls, bad = fused.chol_top_assemble(X11, L21, X22, dK, cols=linv_cols, warps=top_warps)
         Linv, Lp = Ls[0], (Ls[1] if len(Ls) > 1 else None)
     elif triangular == "blocked_chol":
         # L⁻¹ straight from K by XLA's blocked recursion (chol_inv_blocked): no library Cholesky, no L
@@ -751,7 +761,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
         from mjx_loco.qp import fused
         linv_cols = fused.padded_sizes(qs.shape[-1], ls.shape[-1])[0]
     F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                settings.factor_products, top, linv_cols, rhoA, gemms, kpre)
+                settings.factor_products, top, linv_cols, rhoA, gemms, kpre, settings.top_warps)
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -761,7 +771,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
             F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                        settings.factor_products, top, gemms=gemms)
+                        settings.factor_products, top, gemms=gemms, top_warps=settings.top_warps)
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):

@@ -905,16 +905,16 @@ def _top_assemble_kernel(X11_ref, L21_ref, X22_ref, dK_ref, *out_refs, k, h, T, 
     st_ref[...] = jnp.where(iS == 0, bad.astype(jnp.float32), 0.0)
 
 
-def chol_top_schur(K, X11, interpret=None):
+def chol_top_schur(K, X11, interpret=None, warps=_SCALE_WARPS):
     """Kernel A of the top level: (L21, K22 − L21 L21ᵀ) from K (B, k, k) and X11 = chol(K11)⁻¹
-    (B, h, h), h = k // 2."""
+    (B, h, h), h = k // 2. warps: Triton warps per program (QPSettings.top_warps)."""
     from jax.experimental import pallas as pl
 
     Bn, k = K.shape[0], K.shape[-1]
     h = k // 2
     T, KT = _pow2(max(h, k - h)), _pow2(k)
     f32 = jnp.float32
-    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    interpret, vec, mat, kw = _program_specs(warps, interpret)
     kernel = functools.partial(_top_schur_kernel, k=k, h=h, T=T)
     return pl.pallas_call(
         kernel,
@@ -928,10 +928,10 @@ def chol_top_schur(K, X11, interpret=None):
     )(K.astype(f32), X11.astype(f32))
 
 
-def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None):
+def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None, warps=_SCALE_WARPS):
     """Kernel B of the top level: L⁻¹ (B, k, k) = [[X11, 0], [−X22 L21 X11, X22]], or diag(1/dK)
     where any entry is non-finite, and that flag (B,) bool. cols (> k): also L⁻¹ with zero columns
-    up to `cols` (the loop kernel's tile), returned second."""
+    up to `cols` (the loop kernel's tile), returned second. warps: as chol_top_schur's."""
     from jax.experimental import pallas as pl
 
     Bn, h = X11.shape[0], X11.shape[-1]
@@ -940,7 +940,7 @@ def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None):
     T, KT = _pow2(max(h, r)), _pow2(k)
     f32 = jnp.float32
     padded = cols is not None and cols > k
-    interpret, vec, mat, kw = _program_specs(_SCALE_WARPS, interpret)
+    interpret, vec, mat, kw = _program_specs(warps, interpret)
     kernel = functools.partial(_top_assemble_kernel, k=k, h=h, T=T, cols=int(cols or k))
     shapes = [jax.ShapeDtypeStruct((Bn, k, k), f32)] + ([jax.ShapeDtypeStruct((Bn, k, cols), f32)] if padded else [])
     specs = [mat(KT, KT)] + ([mat(KT, _pow2(cols))] if padded else [])
