@@ -3,8 +3,8 @@ QPSettings variant on one warm machine without editing control/tsid.py.
 
     python experiments/env_variant.py --variant factor_gemms=pallas_x3 -- --envs 4096 --breakdown-envs 0 --no-compare
 
-`--variant` takes experiments/warm_gap.py's form (field=value[+field=value], string fields, bool
-ones as true / false). Why a wrapper and not a bench.env flag: EnvConfig's QP settings are
+`--variant` takes experiments/warm_gap.py's form (field=value[+field=value]: string fields, bool
+ones as true / false, int ones as integers). Why a wrapper and not a bench.env flag: EnvConfig's QP settings are
 defaults made from control.tsid.controller_qp_settings when mjx_loco.env is imported, so the
 variant must be in place before that import; this script wraps the function first, then runs
 bench.env's own main on the remaining arguments. Without --variant it runs bench.env unchanged

@@ -780,8 +780,8 @@ def controller_qp_settings(iters: int = 50, **kw):
     - `factor_gemms="auto"` (session 35): on a GPU, L⁻¹Āᵀ and S come from one per-QP kernel with
       3xTF32 dots (qp/fused.py gram_call), while K stays XLA's. On an H100, 16384 QPs: 2.439 ->
       2.349 ms streamed, alternated in one process (BENCHMARKS.md, session 35).
-    `backend="pallas"` (the fused kernel) takes no start scaling, so QPSettings.with_backend restores 10 steps for it. The tick solve (first ms after each policy
-    tick, EnvConfig.qp_tick) keeps OSQP's 10 steps from the identity: tick_qp_settings."""
+    `backend="pallas"` (the fused kernel) takes no start scaling, so QPSettings.with_backend
+    restores 10 steps for it. The tick solve (first ms after each policy tick, EnvConfig.qp_tick) keeps OSQP's 10 steps from the identity: tick_qp_settings."""
     from mjx_loco.qp import QPSettings
     kw.setdefault("polish_rounds", 0)
     kw.setdefault("scaling", 1)

@@ -623,7 +623,7 @@ def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None, gemms="xla"):
 
 
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum", top="xla",
-            linv_cols=None, rhoA=None, gemms="xla", kpre=None, top_warps=4):
+            linv_cols=None, rhoA=None, gemms=("xla", "xla"), kpre=None, top_warps=4):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -639,8 +639,8 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     top: QPSettings.factor_top, resolved ("xla" or "pallas"; used with triangular "blocked_chol").
     linv_cols: with top "pallas", also L⁻¹ with zero columns up to this width (_Factor.Lp, the loop
     kernel's tile). rhoA: diag(ρ)A, from the scale kernel (_k_matrix). gemms: QPSettings.factor_gemms
-    resolved (_gemms_mode) to a pair, K0's and the Gram products', each "xla", "ieee" or "x3" (qp/fused.py
-    k_call and, with a blocked triangular, gram_call), or one of those for both.
+    resolved (_gemms_mode) to a pair, K0's and the Gram products', each "xla", "ieee" or "x3"
+    (qp/fused.py k_call and, with a blocked triangular, gram_call).
     kpre: (K0, σ, dK) already made (the scale kernel's k_out), or None; P is then not read.
     top_warps: QPSettings.top_warps (the top-level kernels' Triton warps).
     """
@@ -650,7 +650,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     if A.shape[-2] > rho_vec.shape[-1]:
         # Ā's zero rows past m (fused.scale_call's pad_rows): L⁻¹Āᵀ and S come out padded; any ρ
         rho_vec = jnp.pad(rho_vec, ((0, 0), (0, A.shape[-2] - rho_vec.shape[-1])), constant_values=1.0)
-    kg, gg = gemms if isinstance(gemms, tuple) else (gemms, gemms)
+    kg, gg = gemms
     K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, kg) if kpre is None else kpre
     m = A.shape[-2]
     if triangular == "auto":
