@@ -1,5 +1,6 @@
-"""`python -m mjx_loco.bench.env` with the controller's QP settings changed, for an env A/B of a
-QPSettings variant on one warm machine without editing control/tsid.py.
+"""`python -m mjx_loco.bench.env` (or, with --bench qp, `mjx_loco.bench.qp`) with the controller's QP
+settings changed, for an A/B of a QPSettings variant on one warm machine without editing
+control/tsid.py.
 
     python experiments/env_variant.py --variant factor_gemms=pallas_x3 -- --envs 4096 --breakdown-envs 0 --no-compare
 
@@ -27,6 +28,9 @@ def main(argv=None):
         argv, rest = argv[:i], argv[i + 1:]
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--variant", default=None, help="field=value[+field=value] of QPSettings (warm_gap's form)")
+    ap.add_argument("--bench", default="env", choices=("env", "qp"),
+                    help="which benchmark runs on the remaining arguments: mjx_loco.bench.env (default) or "
+                         "mjx_loco.bench.qp (its warm rows take controller_qp_settings too)")
     a = ap.parse_args(argv)
     if "mjx_loco.env" in sys.modules:
         raise SystemExit("env_variant: mjx_loco.env was imported before the variant could be applied")
@@ -47,14 +51,17 @@ def main(argv=None):
             return base(iters, **k)
         tsid.controller_qp_settings = patched
         print(f"env_variant: controller_qp_settings with {kw}", flush=True)
+    if a.bench == "qp":
+        from mjx_loco.bench import qp as bench_qp
+        return bench_qp.main(rest)
     from mjx_loco.bench import env as bench_env
     from mjx_loco import env as env_mod
     got = env_mod.EnvConfig().qp
     for f, v in kw.items():
         if getattr(got, f) != v:
             raise SystemExit(f"env_variant: EnvConfig().qp.{f} is {getattr(got, f)!r}, not {v!r}")
-    bench_env.main(rest)
+    return bench_env.main(rest)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -53,7 +53,7 @@ import subprocess
 import sys
 import time
 
-KERNELS = ("fused_loop", "scale", "scale_k", "chol_top", "factor_gemms", "chain", "matvec", "rowloop", "factor", "factor_loop")
+KERNELS = ("fused_loop", "fused_loop_narrow", "scale", "scale_k", "chol_top", "factor_gemms", "chain", "matvec", "rowloop", "factor", "factor_loop")
 # session 13's factor kernel and one-kernel solve, removed in session 14: only from a copy of
 # qp/fused.py that has them (`git show cf4c826:mjx_loco/qp/fused.py`, passed as --fused-from)
 _OLD_KERNELS = {"factor": "factor_call", "factor_loop": "factor_loop_call"}
@@ -195,7 +195,7 @@ def _matvec_call(N, rolled):
 def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    fused = (_fused_module(fused_from) if {"fused_loop", "scale", "scale_k", "chol_top", "factor_gemms", *_OLD_KERNELS} & set(kernels)
+    fused = (_fused_module(fused_from) if {"fused_loop", "fused_loop_narrow", "scale", "scale_k", "chol_top", "factor_gemms", *_OLD_KERNELS} & set(kernels)
              else None)
 
     vec_n, vec_m = (B, n), (B, m)
@@ -206,6 +206,13 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
             S, Bt, L, q, xc, z, y, rv, lo, hi, sig[:, 0], st, interpret=False)
         out["fused_loop"] = (fn, [(B, m, m), (B, n, m), (B, n, n), vec_n, vec_n, vec_m, vec_m, vec_m, vec_m, vec_m,
                                   (B, 1)], st.pallas_warps, ("fused_loop",))
+    if "fused_loop_narrow" in kernels:
+        # QPSettings.narrow_cols: S, L⁻¹Aᵀ and L⁻¹ only as wide as the next multiple of 4, columns masked
+        w4 = lambda k: -(-k // 4) * 4                                                       # noqa: E731
+        fn = lambda S, Bt, L, q, xc, z, y, rv, lo, hi, sig: fused.loop_call(  # noqa: E731
+            S, Bt, L, q, xc, z, y, rv, lo, hi, sig[:, 0], st, interpret=False, narrow=True)
+        out["fused_loop_narrow"] = (fn, [(B, m, w4(m)), (B, n, w4(m)), (B, n, w4(n)), vec_n, vec_n, vec_m, vec_m,
+                                         vec_m, vec_m, vec_m, (B, 1)], st.pallas_warps, ("fused_loop_narrow",))
     # the scale kernel as the controller's 1 kHz solve runs it (one Ruiz step from the warm start's
     # scaling, 4 warps); scale_k: session 30's K mode (the factor's K0 made in the kernel), only with
     # --fused-from a copy that has it (docs/bench/h200-s30/K_scale_kernel_K0.patch applied)
@@ -239,6 +246,11 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
             out[f"gram_{prec}"] = (lambda L, A, prec=prec: fused.gram_call(L, A, precision=prec,  # noqa: E731
                                                                             interpret=False),
                                    [(B, n, N), (B, M, n)], fused._GRAM_WARPS[prec], (f"gram_{prec}",))
+            # the controller's Gram kernel since session 36: Ā at its m rows, narrow columns
+            w4 = lambda k: -(-k // 4) * 4                                                   # noqa: E731
+            out[f"gramc_{prec}"] = (lambda L, A, prec=prec: fused.gram_call(L, A, precision=prec,  # noqa: E731
+                                                                             interpret=False, cols=w4(m)),
+                                    [(B, n, w4(n)), (B, m, n)], fused._GRAM_WARPS[prec], (f"gramc_{prec}",))
             # the scale kernel with K0 made in it (QPSettings.factor_k_in_scale: scale_call's k_out)
             fn = lambda P, q, A, d, e, c, lo, hi, r, prec=prec: fused.scale_call(  # noqa: E731
                 P, q, A, (d, e, c), 1, True, interpret=False, pad_rows=True,

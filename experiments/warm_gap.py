@@ -61,7 +61,7 @@ def controller_settings(loop: str, passes: str | None = None, variant: str | Non
 
 def parse_variant(variant: str | None) -> dict:
     """--variants' "field=value+field=value" as QPSettings keywords (string fields, bool ones as
-    true / false, int ones as integers)."""
+    true / false, int ones as integers, optional ones whose default is None as an integer or none)."""
     if not variant:
         return {}
     default = admm.QPSettings()
@@ -75,6 +75,8 @@ def parse_variant(variant: str | None) -> dict:
             kw[k] = v
         elif isinstance(cur, int) and not isinstance(cur, bool) and v.lstrip("-").isdigit():
             kw[k] = int(v)
+        elif cur is None and eq and hasattr(default, k) and (v.isdigit() or v == "none"):
+            kw[k] = None if v == "none" else int(v)          # an Optional[int] field (gram_warps)
         else:
             raise SystemExit(f"--variants: {item!r} is not field=value with a string field of QPSettings, a "
                              f"bool one = true|false or an int one = an integer (e.g. factor_gemms=pallas, "
@@ -82,7 +84,7 @@ def parse_variant(variant: str | None) -> dict:
     return kw
 
 
-def trace_summary(fn, args, calls, top=25):
+def trace_summary(fn, args, calls, top=80):
     """Device kernels of `calls` calls of fn, read back from a jax.profiler trace."""
     jax.block_until_ready(fn(*args))
     d = tempfile.mkdtemp(prefix="warm_gap_trace_")
@@ -234,7 +236,7 @@ def main(argv=None):
                     print(f"{key:12s} trace {name:10s} wall {tr['wall_s_per_call'] * 1e3:.3f} ms, kernels "
                           f"{tr['kernel_s_per_call'] * 1e3:.3f} ms in {tr['kernels_per_call']:.0f} launches, span "
                           f"{(tr['device_span_s_per_call'] or 0) * 1e3:.3f} ms", flush=True)
-                    for k in tr["top_kernels"][:12]:
+                    for k in tr["top_kernels"][:40]:
                         print(f"    {k['s_per_call'] * 1e6:8.1f} us  x{k['count_per_call']:.0f}  {k['name'][:90]}",
                               flush=True)
                 save()

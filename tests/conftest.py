@@ -47,6 +47,22 @@ def shared_env():
     return LocoEnv(EnvConfig(terrain_obs="map", vx_range=(SHARED_SPEED, SHARED_SPEED), vy_range=(0.0, 0.0)))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _free_solver_programs():
+    """After each test module, drop the QP solver's compiled programs (admm._solve_jit's cache).
+    Why (session 36): each compiled XLA CPU executable keeps its own memory mappings, and the
+    solver's programs with Pallas kernels interpreted are large. After tests/test_qp*.py one process
+    held 51,836 mappings (1,262 once the caches were cleared), and the kernel's limit here is
+    vm.max_map_count = 65,530: two full runs then crashed with a segfault inside XLA's compiler,
+    in tests/test_tsid.py. Only the solver's cache is dropped, so the env programs that
+    tests/test_env.py and tests/test_walk.py share stay compiled."""
+    yield
+    import sys
+    admm = sys.modules.get("mjx_loco.qp.admm")
+    if admm is not None:
+        admm._solve_jit.clear_cache()
+
+
 # Most memory ops (loads and stores) a lowered Triton module may have. Why: Triton's Coalesce pass
 # costs about (memory ops) x (connected ops)^2, so straight-line kernels compile in a time that grows
 # as the cube of their size (BENCHMARKS.md, "The lanes kernels do not compile": a chain of 100 / 200

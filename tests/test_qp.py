@@ -609,6 +609,8 @@ def test_warm_gap_probe_runs(tmp_path):
         warm_gap.main(["--variants", "iters=three"])
     with pytest.raises(SystemExit, match="--variants: 'pallas_warps=3': QPSettings.pallas_warps=3; allowed"):
         warm_gap.main(["--variants", "pallas_warps=3"])
+    assert warm_gap.parse_variant("gram_warps=8+narrow_cols=true") == {"gram_warps": 8, "narrow_cols": True}
+    assert warm_gap.parse_variant("gram_warps=none") == {"gram_warps": None}
     assert warm_gap.parse_variant("pallas_warps=4+factor_gemms=pallas_x3_gram") == {
         "pallas_warps": 4, "factor_gemms": "pallas_x3_gram"}
     with pytest.raises(SystemExit, match="--variants: 'factor_k_in_scale=1' is not field=value"):

@@ -393,6 +393,18 @@ def test_scale_kernel_pad_rows():
         np.testing.assert_array_equal(np.asarray(padded[k]), np.asarray(plain[k]))
 
 
+def _eqns(jp):
+    """Every equation of a jaxpr, with those of its sub-jaxprs (jit, pjit, loops)."""
+    for e in jp.eqns:
+        yield e
+        for p in e.params.values():
+            for sub in (p if isinstance(p, (list, tuple)) else [p]):
+                if hasattr(sub, "jaxpr"):
+                    yield from _eqns(getattr(sub.jaxpr, "jaxpr", sub.jaxpr))
+                elif hasattr(sub, "eqns"):
+                    yield from _eqns(sub)
+
+
 def test_controller_solve_hands_the_loop_kernel_padded_products():
     """With the three kernels (scale, loop, residuals) and the blocked factor (the controller's setting on a GPU) the
     scale kernel pads Ā's rows, so L⁻¹Āᵀ (n, M) and S (M, M) reach the loop kernel straight from
@@ -407,17 +419,7 @@ def test_controller_solve_hands_the_loop_kernel_padded_products():
     assert m < M
     jaxpr = jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs)
 
-    def eqns(jp):
-        for e in jp.eqns:
-            yield e
-            for p in e.params.values():
-                for sub in (p if isinstance(p, (list, tuple)) else [p]):
-                    if hasattr(sub, "jaxpr"):
-                        yield from eqns(getattr(sub.jaxpr, "jaxpr", sub.jaxpr))
-                    elif hasattr(sub, "eqns"):
-                        yield from eqns(sub)
-
-    es = list(eqns(jaxpr.jaxpr))
+    es = list(_eqns(jaxpr.jaxpr))
     producer = {id(v): e for e in es for v in e.outvars}
     [loop] = [e for e in es if e.primitive.name == "pallas_call" and "loop" in str(e.params.get("name", ""))
               + str(e.params.get("name_and_src_info", ""))]
@@ -573,6 +575,12 @@ def test_chol_top_kernels_are_the_top_level(k):
     (Li1,), bad1 = fused.chol_top_assemble(X11, L21, X22, dK)
     np.testing.assert_array_equal(np.asarray(Li1), Li.astype(np.float32))
     np.testing.assert_array_equal(np.asarray(bad1), bad)
+    # padded_only: the padded copy alone, the same (admm._factor with QPSettings.pad_a_rows=False)
+    (Lp2,), bad2 = fused.chol_top_assemble(X11, L21, X22, dK, cols=N, padded_only=True)
+    np.testing.assert_array_equal(np.asarray(Lp2), Lp)
+    np.testing.assert_array_equal(np.asarray(bad2), bad)
+    with pytest.raises(ValueError, match="padded_only needs cols > k"):
+        fused.chol_top_assemble(X11, L21, X22, dK, padded_only=True)
 
 
 def test_scale_kernel_writes_rho_times_a():
@@ -732,6 +740,13 @@ def test_k_and_gram_kernels_are_the_factors_products(precision, tol):
             a = np.asarray(a, np.float64)
             assert (np.abs(a - b).max((-2, -1)) <= tol * np.abs(b).max((-2, -1))).all()
         assert not np.asarray(Bt)[:, :, m:].any() and not np.asarray(S)[:, m:].any()
+    # Ā at its true m rows, the products padded in columns (gram_call's cols): the same numbers
+    Bt2, S2 = fused.gram_call(L, A[:, :m], precision=precision, cols=M)
+    assert Bt2.shape == (B, n, M) and S2.shape == (B, m, M)
+    np.testing.assert_array_equal(np.asarray(Bt2), np.asarray(Bt))
+    np.testing.assert_array_equal(np.asarray(S2), np.asarray(S)[:, :m])
+    with pytest.raises(ValueError, match=r"cols=40 must lie in \[rows, tile\] = \[42, 64\]"):
+        fused.gram_call(L, A[:, :m], precision=precision, cols=40)
 
 
 def test_controller_solve_with_the_gemm_kernels():
@@ -760,6 +775,83 @@ def test_controller_solve_with_the_gemm_kernels():
             assert np.isfinite(np.asarray(f)).all()
         err = (np.abs(np.asarray(k.x)[ok] - np.asarray(a.x)[ok]).max(-1) / scale).max()
         assert err < tol, (gemms, kis, err)
+
+
+def test_factor_leaf_is_speed_only():
+    """QPSettings.factor_leaf (blocked_chol's leaf size below the top level) changes only the order of
+    float32 sums: the controller's GPU program gives the same solution and flags at 4, 8 and 10."""
+    arrs, warm, base = _gpu_program_ms()
+    a = solve(*arrs, base, warm=warm)
+    ok = [0, 1, 3]
+    for leaf in (4, 10):
+        k = solve(*arrs, dataclasses.replace(base, factor_leaf=leaf).validate(), warm=warm)
+        np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
+        err = (np.abs(np.asarray(k.x)[ok] - np.asarray(a.x)[ok]).max(-1)
+               / np.maximum(1.0, np.abs(np.asarray(a.x)[ok]).max(-1))).max()
+        assert err < 1e-3, (leaf, err)
+    for bad, msg in ((1, "factor_leaf=1; must be an int in"), (8.0, "factor_leaf=8.0; must be an int in")):
+        with pytest.raises(UsageError, match=msg):
+            dataclasses.replace(base, factor_leaf=bad).validate()
+
+
+def test_controller_solve_with_products_padded_in_columns():
+    """QPSettings.pad_a_rows=False with the Gram kernel (the controller's GPU program): the scale kernel
+    writes Ā and diag(ρ)Ā at their true m rows, the Gram kernel hands the loop kernel L⁻¹Āᵀ (n, M)
+    and S (m, M), kernel B writes only the padded L⁻¹, no pad pass runs, and the solution and flags
+    are pad_a_rows=True's (zeros either way), also where a factor fails. With XLA's gemms the flag
+    changes nothing."""
+    arrs, warm, base = _gpu_program_ms()
+    base = dataclasses.replace(base, factor_gemms="pallas_x3_gram", pad_a_rows=True, narrow_cols=False).validate()
+    st = dataclasses.replace(base, pad_a_rows=False).validate()
+    B, n, m = arrs[1].shape[0], arrs[1].shape[1], arrs[3].shape[1]
+    N, M = fused.padded_sizes(n, m)
+    assert m < M and n < N
+    jaxpr = jax.make_jaxpr(lambda *a: solve(*a, st, warm=warm))(*arrs)
+    es = list(_eqns(jaxpr.jaxpr))
+    producer = {id(v): e for e in es for v in e.outvars}
+
+    def named(e, name):
+        return e.primitive.name == "pallas_call" and name in (str(e.params.get("name", ""))
+                                                              + str(e.params.get("name_and_src_info", "")))
+    [loop] = [e for e in es if named(e, "mjx_loco_qp_loop")]
+    [scale] = [e for e in es if named(e, "mjx_loco_qp_scale")]
+    [top_b] = [e for e in es if named(e, "mjx_loco_qp_chol_top_b")]
+    S, Bt, Li = loop.invars[:3]
+    assert S.aval.shape == (B, m, M) and Bt.aval.shape == (B, n, M) and Li.aval.shape == (B, n, N)
+    assert named(producer[id(S)], "mjx_loco_qp_gram") and named(producer[id(Bt)], "mjx_loco_qp_gram")
+    assert producer[id(Li)] is top_b and len(top_b.outvars) == 2          # the padded L⁻¹ and the flags
+    assert {v.aval.shape for v in scale.outvars if len(v.aval.shape) == 3} == {(B, n, n), (B, m, n)}
+    assert not any(e.primitive.name == "pad" for e in es)
+    a = solve(*arrs, base, warm=warm)
+    k = solve(*arrs, st, warm=warm)
+    np.testing.assert_array_equal(np.asarray(k.flags), np.asarray(a.flags))
+    assert np.asarray(k.flags)[2] & FLAG_FACTOR_FAILED
+    for f in (k.x, k.y, k.z):
+        assert np.isfinite(np.asarray(f)).all()
+    for f, g in ((k.x, a.x), (k.y, a.y), (k.z, a.z)):
+        f, g = np.asarray(f, np.float64), np.asarray(g, np.float64)
+        assert (np.abs(f - g).max(-1) <= 1e-5 * np.maximum(1.0, np.abs(g).max(-1))).all()
+    # narrow_cols: S, L⁻¹Āᵀ and L⁻¹ only as wide as the next multiple of 4 (not the tiles'), the loop
+    # kernel masks the rest; the same numbers
+    nw = dataclasses.replace(st, narrow_cols=True).validate()
+    es = list(_eqns(jax.make_jaxpr(lambda *a: solve(*a, nw, warm=warm))(*arrs).jaxpr))
+    [loop] = [e for e in es if named(e, "mjx_loco_qp_loop")]
+    w4 = lambda k: -(-k // 4) * 4                                         # noqa: E731
+    assert w4(m) < M and w4(n) < N
+    assert [v.aval.shape for v in loop.invars[:3]] == [(B, m, w4(m)), (B, n, w4(m)), (B, n, w4(n))]
+    assert not any(e.primitive.name == "pad" for e in es)
+    k2 = solve(*arrs, nw, warm=warm)
+    np.testing.assert_array_equal(np.asarray(k2.flags), np.asarray(a.flags))
+    for f, g in ((k2.x, a.x), (k2.y, a.y), (k2.z, a.z)):
+        f, g = np.asarray(f, np.float64), np.asarray(g, np.float64)
+        assert (np.abs(f - g).max(-1) <= 1e-5 * np.maximum(1.0, np.abs(g).max(-1))).all()
+    # with pad_a_rows=True narrow_cols changes nothing (the Gram kernel's columns are the tiles' then)
+    jp = lambda s: str(jax.make_jaxpr(lambda *a: solve(*a, s, warm=warm))(*arrs))          # noqa: E731
+    assert jp(dataclasses.replace(base, narrow_cols=True)) == jp(base)
+    # XLA's Gram products: Ā stays padded whatever the flag, the same program
+    xla = dataclasses.replace(base, factor_gemms="xla")
+    assert jp(xla) == jp(dataclasses.replace(xla, pad_a_rows=False)) == jp(dataclasses.replace(
+        xla, pad_a_rows=False, narrow_cols=True))
 
 
 @pytest.mark.parametrize("precision,tol", [("ieee", 1e-6), ("x3", 1e-5)])
@@ -866,3 +958,30 @@ def test_top_warps_reach_the_top_kernels(monkeypatch):
     args = [jax.ShapeDtypeStruct((3, 38, 38), jnp.float32), jax.ShapeDtypeStruct((3, 19, 19), jnp.float32)]
     text = jax.jit(one).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert re.findall(r"num_warps = (\d+)", text) == ["2", "2"]
+
+
+def test_gram_warps_reach_the_gram_kernel(monkeypatch):
+    """QPSettings.gram_warps: solve passes it to the Gram kernel (a recorded call), and the kernel lowers
+    for CUDA with that many warps (None: its own per precision); a bad value is a one-line error."""
+    with pytest.raises(UsageError, match="QPSettings.gram_warps=3; allowed: None, 1, 2, 4, 8, 16, 32"):
+        QPSettings.warm(gram_warps=3).validate()
+    seen = []
+    orig = fused.gram_call
+
+    def rec(*a, **k):
+        seen.append(k.get("warps"))
+        return orig(*a, **k)
+    monkeypatch.setattr(fused, "gram_call", rec)
+    arrs, warm, st = _gpu_program_ms()
+    st = dataclasses.replace(st, factor_gemms="pallas_x3_gram")
+    for w in (8, 2):                # values no other test compiles, so that each call traces
+        solve(*arrs, dataclasses.replace(st, gram_warps=w).validate(), warm=warm)
+    assert seen == [8, 2]
+    monkeypatch.undo()
+    import re
+    import jax.numpy as jnp
+    args = [jax.ShapeDtypeStruct((3, 38, 40), jnp.float32), jax.ShapeDtypeStruct((3, 42, 38), jnp.float32)]
+    for w, want in ((8, "8"), (None, str(fused._GRAM_WARPS["x3"]))):
+        fn = lambda L, A, w=w: fused.gram_call(L, A, precision="x3", interpret=False, cols=44, warps=w)  # noqa: E731
+        text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        assert re.findall(r"num_warps = (\d+)", text) == [want]

@@ -8,9 +8,12 @@ from experiments import triton_offline
 
 def test_lowers_the_chain_with_one_load_per_row_and_the_loop_kernel():
     """The `chain` kernel is N row loads in one dependency chain (the growth the tool measures);
-    `fused_loop` is qp/fused.py's loop kernel. Both lower to one Triton module each."""
-    mods = triton_offline._lower(triton_offline._specs(["chain", "fused_loop"], 5, 6, loads=(7, 12)))
-    assert sorted(mods) == ["chain_12", "chain_7", "fused_loop"]
+    `fused_loop` is qp/fused.py's loop kernel, `fused_loop_narrow` the same with narrow_cols' column
+    masks. Each lowers to one Triton module."""
+    mods = triton_offline._lower(triton_offline._specs(["chain", "fused_loop", "fused_loop_narrow"], 5, 6,
+                                                       loads=(7, 12)))
+    assert sorted(mods) == ["chain_12", "chain_7", "fused_loop", "fused_loop_narrow"]
+    assert mods["fused_loop_narrow"][0] != mods["fused_loop"][0]     # its column masks (QPSettings.narrow_cols)
     # row loads: Pallas lowers the output write as a swap, a load (dead) plus the store
     loads = {k: mods[k][0].count("tt.load") - mods[k][0].count("tt.store") for k in ("chain_7", "chain_12")}
     assert loads == {"chain_7": 7, "chain_12": 12}
@@ -30,7 +33,8 @@ def test_bad_input_is_a_one_line_error_and_overwrites_nothing(tmp_path):
     tool = str(root / "experiments" / "triton_offline.py")
     r = subprocess.run([sys.executable, tool, "--kernels", "lanes"], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
-    assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, scale, scale_k, "
+    assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, fused_loop_narrow, "
+                                "scale, scale_k, "
                                 "chol_top, factor_gemms, chain, matvec, rowloop, factor, factor_loop")
     (tmp_path / "triton_offline.json").write_text("{}")
     r = subprocess.run([sys.executable, tool, "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
@@ -113,8 +117,10 @@ def test_lowers_the_factor_gemm_kernels_at_their_warps():
     _SCALE_K_WARPS); only the 3xTF32 ones ask for TF32x3 dots."""
     from mjx_loco.qp import fused
     mods = triton_offline._lower(triton_offline._specs(["factor_gemms"], 38, 42))
-    assert sorted(mods) == ["gram_ieee", "gram_x3", "k_ieee", "k_x3", "scalek_ieee", "scalek_x3"]
+    assert sorted(mods) == ["gram_ieee", "gram_x3", "gramc_ieee", "gramc_x3", "k_ieee", "k_x3", "scalek_ieee",
+                            "scalek_x3"]
     for name, (text, warps) in mods.items():
         kind, prec = name.split("_")
-        assert warps == {"k": fused._K_WARPS, "gram": fused._GRAM_WARPS, "scalek": fused._SCALE_K_WARPS}[kind][prec]
+        assert warps == {"k": fused._K_WARPS, "gram": fused._GRAM_WARPS, "gramc": fused._GRAM_WARPS,
+                         "scalek": fused._SCALE_K_WARPS}[kind][prec]
         assert ("tf32x3" in text) == (prec == "x3"), name

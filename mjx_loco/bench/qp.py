@@ -115,6 +115,10 @@ def _parse(argv):
     p.add_argument("--factor-k-in-scale", action="store_true",
                    help="QPSettings.factor_k_in_scale for the warm settings (with --factor-gemms pallas or "
                         "pallas_x3): K0 made in the scale kernel where it runs for the loop kernel")
+    p.add_argument("--pad-a-rows", action=argparse.BooleanOptionalAction, default=None,
+                   help="QPSettings.pad_a_rows for the warm settings (default: the settings' own): with "
+                        "--no-pad-a-rows and the Gram kernel, Ā keeps its m rows and the Gram kernel pads "
+                        "L⁻¹Āᵀ and S in columns for the loop kernel")
     p.add_argument("--warm-backends", default=None,
                    help="comma-separated QPSettings.backend values timed at the warm setting: xla, pallas "
                         "(default: xla,pallas on a GPU, xla elsewhere, where pallas is only interpreted)")
@@ -389,6 +393,8 @@ def _main(argv: Sequence[str] | None = None) -> None:
         warm_s = dataclasses.replace(warm_s, **speed).validate()
     if a.factor_top is not None:
         warm_s = dataclasses.replace(warm_s, factor_top=a.factor_top).validate()
+    if a.pad_a_rows is not None:
+        warm_s = dataclasses.replace(warm_s, pad_a_rows=a.pad_a_rows).validate()
     if a.factor_gemms is not None or a.factor_k_in_scale:
         warm_s = dataclasses.replace(warm_s, factor_gemms=a.factor_gemms or warm_s.factor_gemms,
                                      factor_k_in_scale=a.factor_k_in_scale or warm_s.factor_k_in_scale).validate()

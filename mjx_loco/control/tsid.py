@@ -780,6 +780,16 @@ def controller_qp_settings(iters: int = 50, **kw):
     - `factor_gemms="auto"` (session 35): on a GPU, L⁻¹Āᵀ and S come from one per-QP kernel with
       3xTF32 dots (qp/fused.py gram_call), while K stays XLA's. On an H100, 16384 QPs: 2.439 ->
       2.349 ms streamed, alternated in one process (BENCHMARKS.md, session 35).
+    - `pad_a_rows=False` (session 36): with the Gram kernel, the scale kernel writes Ā and diag(ρ)Ā at
+      their true m rows (not padded to the loop kernel's 64), the Gram kernel writes L⁻¹Āᵀ (n, 64) and
+      S (m, 64) with zero columns, and the factor's kernel B only the padded L⁻¹: ~0.5 GB less HBM
+      traffic per 16384 QPs. On two H100s, alternated in one process: 2.234 -> 2.138 and 2.183 ->
+      2.083 ms streamed; bench.qp 6.63M -> 7.03M and 7.18M -> 7.41M QPs/s, same accuracy; the env at
+      4096 envs 0.768 -> 0.776 of bare physics (BENCHMARKS.md, session 36).
+    - `narrow_cols=True` (session 36): S and L⁻¹Āᵀ reach the loop kernel 44 columns wide and L⁻¹ 40
+      (multiples of 4), not 64; the loop kernel masks the rest. On an H100, alternated in one process:
+      2.139 -> 2.117 ms streamed; bench.qp at 16384 6.88M -> 7.10M QPs/s, same accuracy; the env at
+      4096 envs 0.771 -> 0.774 (BENCHMARKS.md, session 36).
     `backend="pallas"` (the fused kernel) takes no start scaling, so QPSettings.with_backend
     restores 10 steps for it. The tick solve (first ms after each policy tick, EnvConfig.qp_tick) keeps OSQP's 10 steps from the identity: tick_qp_settings."""
     from mjx_loco.qp import QPSettings
@@ -796,6 +806,8 @@ def controller_qp_settings(iters: int = 50, **kw):
     kw.setdefault("factor_products", "reduce")   # blocked_chol's products as XLA fusions (session 32)
     kw.setdefault("factor_top", "auto")      # blocked_chol's top level as two kernels on a GPU (session 33)
     kw.setdefault("factor_gemms", "auto")    # L⁻¹Āᵀ and S as one 3xTF32 kernel on a GPU (session 35)
+    kw.setdefault("pad_a_rows", False)       # Ā at its m rows, the Gram kernel pads columns (session 36)
+    kw.setdefault("narrow_cols", True)       # S, L⁻¹Āᵀ, L⁻¹ padded to 4-multiples, not 64 (session 36)
     return QPSettings.warm(iters, **kw)
 
 

@@ -207,6 +207,33 @@ class QPSettings:
     # (16384 controller QPs, alternated in one process): 2.440 ms streamed against 2.388 for pallas_x3
     # without it, and 13.34 against 12.28 with pallas; slower both ways, so nothing sets it.
     factor_k_in_scale: bool = False
+    # With the scale, loop and residual kernels and the Gram kernel (factor_gemms "pallas",
+    # "pallas_x3" or "pallas_x3_gram" with a blocked triangular), how the factor's products reach
+    # the loop kernel's tiles: True, Ā padded with zero rows to the tile height M (as the cuBLAS
+    # gemms of factor_gemms="xla" need, so L⁻¹Āᵀ (n, M) and S (M, M) come out padded); False, Ā and
+    # diag(ρ)Ā at their true m rows, the Gram kernel writes L⁻¹Āᵀ (n, M) and S (m, M) with zero
+    # columns past m, and kernel B of the factor's top level writes only the padded L⁻¹ (the
+    # unpadded one is read by nothing then). Same numbers (zeros either way); speed only. Why
+    # (session 36): at n 38, m 42, 16384 QPs, the zero rows and the unread L⁻¹ were ~0.55 GB of
+    # the warm solve's ~3.3 GB of HBM traffic, and every stage but the loop kernel ran near the
+    # card's bandwidth. On two H100s, alternated in one process: 2.234 -> 2.138 and 2.183 -> 2.083 ms
+    # streamed (the Gram kernel 325 -> 297 µs, K's gemm 202 -> 171, kernel B 159 -> 134, the scale
+    # kernel 289 -> 276). The controller sets False (BENCHMARKS.md, session 36).
+    pad_a_rows: bool = True
+    # With pad_a_rows=False in effect and factor_top's kernels (elsewhere ignored): True pads the
+    # columns of S and L⁻¹Āᵀ (m of them) and of L⁻¹ (n) only to a multiple of 4, so rows stay 16-byte
+    # aligned, not to the loop kernel's power-of-2 tiles; the loop kernel masks the columns past
+    # them (ptxas: 196 registers against 193, the same 4-wide loads). Same numbers; speed only. At
+    # n 38, m 42 the zero columns to 64 are ~2.5k floats a QP. On an H100, alternated in one process:
+    # 2.139 -> 2.117 ms streamed (kernel B 134 -> 127 µs; the Gram kernel's time did not move, so
+    # its writes do not bound it). The controller sets True (BENCHMARKS.md, session 36).
+    narrow_cols: bool = False
+    # Leaf size of blocked_chol's recursion below the top level (chol_inv_blocked's `leaf`): blocks
+    # of at most this many rows are factored by unrolled scalar code. Speed only. 8 splits the
+    # controller's 19-row halves into leaves of 4-5 rows; 10 (leaves of 9-10, one level fewer) took
+    # 2.196 against 2.083 ms streamed, and 20 (the halves as leaves) 2.257 against 2.092, on an H100
+    # in session 36 (BENCHMARKS.md).
+    factor_leaf: int = 8
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
@@ -242,6 +269,11 @@ class QPSettings:
     # QPs, alternated in one process) the warm solve streamed in 2.205 ms at 4 and at 2 warps, and in
     # 2.219 at 1 (BENCHMARKS.md), so 4 stays.
     top_warps: int = 4
+    # Triton warps per program of the Gram kernel (factor_gemms' L⁻¹Āᵀ and S; speed only). None: the
+    # kernel's own, 4 for 3xTF32 dots and 8 for IEEE ones (qp/fused.py _GRAM_WARPS, from session 34's
+    # ptxas screen; never timed against each other). ptxas (sm_90a, the controller's 3xTF32 kernel,
+    # session 36): 126 registers at 4 and at 8 warps, no spills, 48 wgmma against 88. Untimed.
+    gram_warps: Optional[int] = None
     # True: P is used as given, not replaced by (P + Pᵀ)/2 (XLA backend). For callers whose P is
     # symmetric by construction (up to rounding), as the controller's is: forming Pᵀ took two
     # transposing passes over P, 158 of the warm solve's 3,895 µs of kernels at 16384 QPs on an
@@ -340,12 +372,20 @@ class QPSettings:
             bad(f"QPSettings.scale={self.scale!r}; allowed: {', '.join(SCALES)}")
         if self.residuals not in SCALES:
             bad(f"QPSettings.residuals={self.residuals!r}; allowed: {', '.join(SCALES)}")
+        if not isinstance(self.pad_a_rows, bool):
+            bad(f"QPSettings.pad_a_rows={self.pad_a_rows!r}; must be True or False")
+        if not isinstance(self.narrow_cols, bool):
+            bad(f"QPSettings.narrow_cols={self.narrow_cols!r}; must be True or False")
+        if not (isinstance(self.factor_leaf, int) and 2 <= self.factor_leaf <= 64):
+            bad(f"QPSettings.factor_leaf={self.factor_leaf!r}; must be an int in [2, 64]")
         if not isinstance(self.p_symmetric, bool):
             bad(f"QPSettings.p_symmetric={self.p_symmetric!r}; must be True or False")
         if self.pallas_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.pallas_warps={self.pallas_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
         if self.top_warps not in (1, 2, 4, 8, 16, 32):
             bad(f"QPSettings.top_warps={self.top_warps!r}; allowed: 1, 2, 4, 8, 16, 32")
+        if self.gram_warps not in (None, 1, 2, 4, 8, 16, 32):
+            bad(f"QPSettings.gram_warps={self.gram_warps!r}; allowed: None, 1, 2, 4, 8, 16, 32")
         if self.backend == "pallas":
             from mjx_loco.qp.fused import unsupported_reason
             why = unsupported_reason(self, jnp.float32)
@@ -623,7 +663,8 @@ def _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA=None, gemms="xla"):
 
 
 def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="einsum", top="xla",
-            linv_cols=None, rhoA=None, gemms=("xla", "xla"), kpre=None, top_warps=4):
+            linv_cols=None, rhoA=None, gemms=("xla", "xla"), kpre=None, top_warps=4, gram_cols=None, leaf=8,
+            gram_warps=None):
     """K = P + σI + A^T diag(ρ) A, L = chol(K), S = (L^-1 A^T)^T (L^-1 A^T), c = -A K^-1 q_eff,
     with q_eff = q - σ x_c (OSQP's proximal term, centre x_c).
 
@@ -643,6 +684,10 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     (qp/fused.py k_call and, with a blocked triangular, gram_call).
     kpre: (K0, σ, dK) already made (the scale kernel's k_out), or None; P is then not read.
     top_warps: QPSettings.top_warps (the top-level kernels' Triton warps).
+    gram_cols: with the Gram kernel and linv_cols, Bt (n, gram_cols) and S (m, gram_cols) with zero
+    columns past m, and only the padded L⁻¹ made (QPSettings.pad_a_rows=False); Linv is then a view
+    of Lp that only dead code reads (the loop kernel takes Lp).
+    leaf: QPSettings.factor_leaf (chol_inv_blocked's). gram_warps: QPSettings.gram_warps.
     """
     n = q.shape[-1]
     Lp = None
@@ -651,25 +696,31 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
         # Ā's zero rows past m (fused.scale_call's pad_rows): L⁻¹Āᵀ and S come out padded; any ρ
         rho_vec = jnp.pad(rho_vec, ((0, 0), (0, A.shape[-2] - rho_vec.shape[-1])), constant_values=1.0)
     kg, gg = gemms
-    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, kg) if kpre is None else kpre
-    m = A.shape[-2]
     if triangular == "auto":
         from mjx_loco._compat import on_gpu
         triangular = "blocked_chol" if on_gpu() else "trsm"
+    K0, sig, dK = _k_matrix(P, A, rho_vec, sigma, max_cond, rhoA, kg) if kpre is None else kpre
+    m = A.shape[-2]
     # Later solves with L become matvecs with L^-1 (cheaper on the GPU than batched trsm of
     # vectors, and each trsm costs ~1 s of CPU compile time).
     if triangular == "blocked_chol" and top == "pallas" and n > 8:
         # the top level as qp/fused.py's two kernels (QPSettings.factor_top), the rest as chol_inv_blocked
         from mjx_loco.qp import fused
         h = n // 2
-        X11 = chol_inv_blocked(K0[..., :h, :h], shift=sig, products=products)
+        X11 = chol_inv_blocked(K0[..., :h, :h], leaf, shift=sig, products=products)
         L21, Sch = fused.chol_top_schur(K0, X11, warps=top_warps)
-        X22 = chol_inv_blocked(Sch, shift=sig, products=products)
-        Ls, bad = fused.chol_top_assemble(X11, L21, X22, dK, cols=linv_cols, warps=top_warps)
-        Linv, Lp = Ls[0], (Ls[1] if len(Ls) > 1 else None)
+        X22 = chol_inv_blocked(Sch, leaf, shift=sig, products=products)
+        only_padded = gram_cols is not None and gg != "xla" and linv_cols is not None and linv_cols > n
+        Ls, bad = fused.chol_top_assemble(X11, L21, X22, dK, cols=linv_cols, warps=top_warps,
+                                          padded_only=only_padded)
+        if only_padded:
+            Lp = Ls[0]
+            Linv = Lp[..., :n]
+        else:
+            Linv, Lp = Ls[0], (Ls[1] if len(Ls) > 1 else None)
     elif triangular == "blocked_chol":
         # L⁻¹ straight from K by XLA's blocked recursion (chol_inv_blocked): no library Cholesky, no L
-        Linv = chol_inv_blocked(K0, shift=sig, products=products)
+        Linv = chol_inv_blocked(K0, leaf, shift=sig, products=products)
         bad = ~jnp.all(jnp.isfinite(Linv), axis=(-2, -1))
         Linv = jnp.where(bad[:, None, None], eye / dK[:, None, :], Linv)
     else:
@@ -682,7 +733,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
         if gg != "xla":
             from mjx_loco.qp import fused
             # from the padded copy when there is one: its rows are 16-byte aligned (see chol_top_assemble)
-            Bt, S = fused.gram_call(Linv if Lp is None else Lp, A, precision=gg)
+            Bt, S = fused.gram_call(Linv if Lp is None else Lp, A, precision=gg, cols=gram_cols, warps=gram_warps)
         else:
             Bt = jnp.einsum("bij,bkj->bik", Linv, A, precision=HIGHEST)
     else:   # one triangular solve for [A^T, I]
@@ -756,12 +807,21 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
     top = "pallas" if _use_top_kernel(settings, dtype) else "xla"
     gemms = _gemms_mode(settings, dtype)
     # with the loop kernel, the top-level kernel also writes L⁻¹ padded to the loop kernel's tile
-    linv_cols = None
-    if kernel and top == "pallas":
+    linv_cols = gram_cols = None
+    n, m = qs.shape[-1], ls.shape[-1]
+    in_cols = kernel and _products_in_cols(settings, dtype)
+    # QPSettings.narrow_cols: widths to a multiple of 4, not to the loop kernel's power-of-2 tiles
+    narrow = in_cols and top == "pallas" and settings.narrow_cols
+    if kernel:
         from mjx_loco.qp import fused
-        linv_cols = fused.padded_sizes(qs.shape[-1], ls.shape[-1])[0]
+        N, M = fused.padded_sizes(n, m)
+        if top == "pallas":
+            linv_cols = -(-n // 4) * 4 if narrow else N
+        if in_cols:
+            gram_cols = -(-m // 4) * 4 if narrow else M
     F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                settings.factor_products, top, linv_cols, rhoA, gemms, kpre, settings.top_warps)
+                settings.factor_products, top, linv_cols, rhoA, gemms, kpre, settings.top_warps, gram_cols,
+                settings.factor_leaf, settings.gram_warps)
     fbad = F.bad
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
@@ -771,7 +831,8 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             xc = _x_from_w(F, rho_vec * z - y)
             rho_vec = _rho_vector(rho, is_eq, is_free, settings)
             F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
-                        settings.factor_products, top, gemms=gemms, top_warps=settings.top_warps)
+                        settings.factor_products, top, gemms=gemms, top_warps=settings.top_warps,
+                        leaf=settings.factor_leaf, gram_warps=settings.gram_warps)
             return F, rho, rho_vec, fbad | F.bad
 
         def prox(F, rho, rho_vec, fbad):
@@ -790,7 +851,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
         # of x̃'s two products, 7 matvec fusions down to 4 (BENCHMARKS.md, session 28).
         from mjx_loco.qp import fused
         z, y, y_prev, xs = fused.loop_call(F.S, F.Bt, F.Linv if F.Lp is None else F.Lp, qs, xc, z, y, rho_vec, ls,
-                                           us, F.sig, settings)
+                                           us, F.sig, settings, narrow=narrow)
         return xs, z, y, y_prev, rho, fbad
     elif segs:
         z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
@@ -856,17 +917,19 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         # the factor's products (no polishing, the residual kernel): then L⁻¹Āᵀ (n, M) and S (M, M)
         # come out of their gemms in the loop kernel's layout, and loop_call has no pad pass for them.
         # Not at iters = 0: then no loop runs and _factor_and_iterate's x̃ takes the unpadded products.
-        pad_rows = (settings.iters > 0 and _use_loop_kernel(settings, dtype, bounds)
-                    and _use_pass_kernel(settings, "residuals", dtype) and not settings.polish_rounds)
-        # With the loop kernel (pad_rows) the kernel also writes diag(ρ)Ā for K's gemm, with the
+        loop_only = (settings.iters > 0 and _use_loop_kernel(settings, dtype, bounds)
+                     and _use_pass_kernel(settings, "residuals", dtype) and not settings.polish_rounds)
+        # QPSettings.pad_a_rows=False: with the Gram kernel, Ā keeps its m rows; the kernel pads columns
+        pad_rows = loop_only and not _products_in_cols(settings, dtype)
+        # With the loop kernel (loop_only) the kernel also writes diag(ρ)Ā for K's gemm, with the
         # per-row ρ made as below (_rho_vector on the scaled bounds): one XLA pass fewer (_k_matrix)
         # (not with QPSettings.factor_gemms' K kernel, which scales Ā's rows by ρ itself). With
         # QPSettings.factor_k_in_scale the kernel makes K0, σ and dK from them instead (k_out).
         k_gemms = _gemms_mode(settings, dtype)[0]
         k_out = ((k_gemms, settings.sigma, _max_cond(settings, dtype))
-                 if pad_rows and settings.factor_k_in_scale else None)
+                 if loop_only and settings.factor_k_in_scale else None)
         rho_rows = ((l, u, rho, settings.rho_eq_scale, settings.rho_min, settings.inf_bound, RHO_TOL)
-                    if pad_rows and (k_gemms == "xla" or k_out) else None)
+                    if loop_only and (k_gemms == "xla" or k_out) else None)
         Ps, qs, As, D, E, cs, fin_pqa, *rA = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
                                                               settings.p_symmetric, pad_rows=pad_rows,
                                                               rho_rows=rho_rows, k_out=k_out)
@@ -1130,6 +1193,18 @@ def _gemms_mode(settings, dtype) -> tuple[str, str]:
     if g == "pallas_x3_gram":
         return "xla", "x3"
     return ("ieee", "ieee") if g == "pallas" else ("x3", "x3")
+
+
+def _products_in_cols(settings, dtype) -> bool:
+    """QPSettings.pad_a_rows=False in effect: the Gram kernel makes L⁻¹Āᵀ and S (a blocked
+    triangular on the GPU path), so Ā keeps its true rows and the kernel pads their columns."""
+    if settings.pad_a_rows:
+        return False
+    tri = settings.triangular
+    if tri == "auto":
+        from mjx_loco._compat import on_gpu
+        tri = "blocked_chol" if on_gpu() else "trsm"
+    return tri in ("blocked", "blocked_chol") and _gemms_mode(settings, dtype)[1] != "xla"
 
 
 def _use_loop_kernel(settings, dtype, rho_bounds) -> bool:

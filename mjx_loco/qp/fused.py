@@ -466,7 +466,7 @@ _REFRESH_ROWS = 8
 
 
 def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref,
-                 zo_ref, yo_ref, ypo_ref, xo_ref, *, n, m, big, iters, prox_every, alpha, sym):
+                 zo_ref, yo_ref, ypo_ref, xo_ref, *, n, m, big, iters, prox_every, alpha, sym, widths=None):
     """The loop kernel: `iters` iterations from the XLA setup's S, L⁻¹Aᵀ, L⁻¹, with the proximal
     refreshes of _segments in a form that holds neither L⁻¹Aᵀ nor L⁻¹ in registers.
 
@@ -482,7 +482,12 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
 
     Since session 28 the first b comes from the initial proximal centre (xc_ref) here, and the
     last x̃ (the same sum as x_c, from the final z, y) goes out in xo_ref: XLA computed both
-    before, as separate batched matvecs (3 of the warm solve's 7 matvec fusions on an H100)."""
+    before, as separate batched matvecs (3 of the warm solve's 7 matvec fusions on an H100).
+
+    widths (QPSettings.narrow_cols): the true column counts of S, L⁻¹Aᵀ and L⁻¹ when they are
+    narrower than their tiles (each ≥ m or n, a multiple of 4 so rows stay 16-byte aligned and the
+    loads 4-wide); their columns past those are masked, read as 0. None: the arrays are the tiles'
+    width (loop_call padded them)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
@@ -490,11 +495,17 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
     # read, and set to the padding's value (0; or ρ = 1 and ±big for the free padded rows; loop_call)
     rows = lambda shape, k, r0=0: jax.lax.broadcasted_iota(jnp.int32, shape, 0) + r0 < k    # noqa: E731
     ld = lambda ref, k, other=0.0: plt.load(ref, mask=rows(ref.shape, k), other=other)       # noqa: E731
+    wS, wB, wX = widths or (S_ref.shape[-1], Bt_ref.shape[-1], X_ref.shape[-1])
+
+    def cols(mask, w):                   # and the columns past the array's width w (narrow_cols)
+        if w >= mask.shape[-1]:
+            return mask
+        return mask & (jax.lax.broadcasted_iota(jnp.int32, mask.shape, mask.ndim - 1) < w)
     qs = ld(qs_ref, n)
     z, y = ld(z_ref, m), ld(y_ref, m)
     rho_vec, ls, us = ld(rv_ref, m, 1.0), ld(l_ref, m, -big), ld(u_ref, m, big)
     sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
-    S = ld(S_ref, m)
+    S = plt.load(S_ref, mask=cols(rows(S_ref.shape, m), wS), other=0.0)
     mv, mtv = _kmv, _kmtv
 
     C = _REFRESH_ROWS
@@ -508,7 +519,8 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
 
     def chunk(ref, k):                   # rows kC .. kC + C - 1 of a matrix (or vector) block
         sub = ref.at[pl.ds(k * C, C)]
-        return plt.load(sub, mask=rows(sub.shape, n, k * C), other=0.0)
+        w = wX if ref is X_ref else wB
+        return plt.load(sub, mask=cols(rows(sub.shape, n, k * C), w), other=0.0)
 
     def with_b(r):
         """(p, c) from b = L⁻¹ r, chunk by chunk: b_k = X_k r, p = Σ X_kᵀ b_k, c = -Σ Bt_kᵀ b_k."""
@@ -536,7 +548,7 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
     plt.store(xo_ref, x_of(z, y, p), mask=rows(xo_ref.shape, n))
 
 
-def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret=None):
+def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret=None, narrow=False):
     """`settings.iters` ADMM iterations (with the proximal refresh every `prox_every`, no ρ
     updates) on flat float32 batches of admm._factor's products: S (B,m,m) or (B,M,M), Bt = L⁻¹Aᵀ
     (B,n,m) or (B,n,M) (zero past m: a scale kernel's pad_rows, then there is nothing to pad),
@@ -557,7 +569,11 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
       72 before. This form has 56 shuffles, 350 instructions against 409, and 207 registers
       against 254 (ptxas for sm_90 via experiments/triton_offline.py; BENCHMARKS.md, session 22).
     On an H100 (session 27) this form ran the loop stage in 82-92 ns per QP against 105-107 for
-    64 × 64 operands (setup_breakdown, blocked call by call)."""
+    64 × 64 operands (setup_breakdown, blocked call by call).
+
+    narrow (QPSettings.narrow_cols): S, Bt and Linv go in as they are, their widths between m (or n)
+    and the tile's and multiples of 4 (the factor's kernels write them so); the kernel masks the
+    columns past those widths instead of reading zero columns."""
     from jax.experimental import pallas as pl
 
     Bn, n = qs.shape
@@ -568,13 +584,23 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
 
     # padded rows (masked in the kernel): free (±big), ρ = 1, S = 0 there, so their z and y
     # stay 0; padded columns: 0
-    args = ((_pad(S, (S.shape[1], M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
+    widths = None
+    if narrow:
+        widths = (S.shape[-1], Bt.shape[-1], Linv.shape[-1])
+        for name, w, lo, hi in (("S", widths[0], m, M), ("Bt", widths[1], m, M), ("Linv", widths[2], n, N)):
+            if not (lo <= w <= hi and w % 4 == 0 or w in (lo, hi)):
+                raise ValueError(f"loop_call(narrow=True): {name} has {w} columns; need a multiple of 4 "
+                                 f"in [{lo}, {hi}] (or exactly {lo})")
+        mats = (S.astype(f32), Bt.astype(f32), Linv.astype(f32))
+    else:
+        mats = (_pad(S, (S.shape[1], M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
+    args = (mats
             + tuple(a.astype(f32) for a in (qs, xc, z, y, rho_vec, ls, us))
             + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)),))
     interpret, vec, mat, kw = _program_specs(settings.pallas_warps, interpret)
     kernel = functools.partial(_loop_kernel, n=n, m=m, big=big, iters=int(settings.iters),
                                prox_every=int(settings.prox_every), alpha=float(settings.alpha),
-                               sym=settings.matvec == "symmetric")
+                               sym=settings.matvec == "symmetric", widths=widths)
     return pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((Bn, m), f32), jax.ShapeDtypeStruct((Bn, m), f32),
@@ -874,7 +900,7 @@ def _top_assemble_kernel(X11_ref, L21_ref, X22_ref, dK_ref, *out_refs, k, h, T, 
     from jax.experimental.pallas import triton as plt
 
     r = k - h
-    Li_ref, st_ref = out_refs[0], out_refs[-1]
+    st_ref = out_refs[-1]
     X11 = plt.load(X11_ref, mask=_mask2(h, h, T, T), other=0.0)
     L21 = plt.load(L21_ref, mask=_mask2(r, h, T, T), other=0.0)
     X22 = plt.load(X22_ref, mask=_mask2(r, r, T, T), other=0.0)
@@ -894,8 +920,8 @@ def _top_assemble_kernel(X11_ref, L21_ref, X22_ref, dK_ref, *out_refs, k, h, T, 
     for ref in out_refs[:-1]:
         for r0, c0, nr, nc, v in blocks:
             plt.store(ref.at[pl.ds(r0, T), pl.ds(c0, T)], v, mask=_mask2(nr, nc, T, T))
-    if len(out_refs) == 3:                       # the padded copy: zero columns k .. cols - 1
-        Lp_ref = out_refs[1]
+    if cols > k:                                 # the padded copy: zero columns k .. cols - 1
+        Lp_ref = out_refs[-2]
         c_loc = jax.lax.broadcasted_iota(jnp.int32, (T, T), 1)
         for c0 in range(cols - T, k - T, -T):    # tiles ending at cols, the block's edge
             for r0, nr in ((0, h), (h, r)):
@@ -928,10 +954,12 @@ def chol_top_schur(K, X11, interpret=None, warps=_SCALE_WARPS):
     )(K.astype(f32), X11.astype(f32))
 
 
-def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None, warps=_SCALE_WARPS):
+def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None, warps=_SCALE_WARPS, padded_only=False):
     """Kernel B of the top level: L⁻¹ (B, k, k) = [[X11, 0], [−X22 L21 X11, X22]], or diag(1/dK)
     where any entry is non-finite, and that flag (B,) bool. cols (> k): also L⁻¹ with zero columns
-    up to `cols` (the loop kernel's tile), returned second. warps: as chol_top_schur's."""
+    up to `cols` (the loop kernel's tile), returned second. warps: as chol_top_schur's.
+    padded_only (with cols > k): only the padded copy, returned alone (for callers that read
+    nothing else: admm._factor with the Gram kernel; 95 MB fewer written per 16384 QPs at n 38)."""
     from jax.experimental import pallas as pl
 
     Bn, h = X11.shape[0], X11.shape[-1]
@@ -940,10 +968,13 @@ def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None, warps=_SCALE
     T, KT = _pow2(max(h, r)), _pow2(k)
     f32 = jnp.float32
     padded = cols is not None and cols > k
+    if padded_only and not padded:
+        raise ValueError(f"chol_top_assemble: padded_only needs cols > k = {k}; got cols={cols!r}")
     interpret, vec, mat, kw = _program_specs(warps, interpret)
     kernel = functools.partial(_top_assemble_kernel, k=k, h=h, T=T, cols=int(cols or k))
-    shapes = [jax.ShapeDtypeStruct((Bn, k, k), f32)] + ([jax.ShapeDtypeStruct((Bn, k, cols), f32)] if padded else [])
-    specs = [mat(KT, KT)] + ([mat(KT, _pow2(cols))] if padded else [])
+    shapes = (([] if padded_only else [jax.ShapeDtypeStruct((Bn, k, k), f32)])
+              + ([jax.ShapeDtypeStruct((Bn, k, cols), f32)] if padded else []))
+    specs = ([] if padded_only else [mat(KT, KT)]) + ([mat(KT, _pow2(cols))] if padded else [])
     outs = pl.pallas_call(
         kernel,
         out_shape=tuple(shapes) + (jax.ShapeDtypeStruct((Bn, _NSTAT), f32),),
@@ -985,6 +1016,11 @@ def chol_top_assemble(X11, L21, X22, dK, cols=None, interpret=None, warps=_SCALE
 # gemm and K0's fusion, and the Gram kernel 324 µs, against cuBLAS's 407 for its two gemms. So the
 # controller runs only the Gram kernel ("pallas_x3_gram", through factor_gemms="auto"): 2.349
 # against 2.439 ms for XLA's products.
+# Session 36 (H100, BENCHMARKS.md): from Ā at its m rows the kernel writes the loop kernel's layout
+# itself (gram_call's cols; QPSettings.pad_a_rows, narrow_cols): 325 -> 297 µs. Its time stayed at
+# 297 µs when its writes shrank by a further ~105 MB, and the products in row blocks of L⁻¹ (310k
+# multiply-adds a QP against 524k, smaller dots) took 404 µs: it is bound by its dots' pipeline,
+# neither by HBM nor by the multiply-add count.
 
 GEMM_PRECISIONS = ("ieee", "x3")
 _K_WARPS = {"ieee": 8, "x3": 8}
@@ -1078,7 +1114,7 @@ def k_call(P, A, rho, sigma, max_cond, precision="ieee", interpret=None):
     return K, st[:, 0], dK
 
 
-def _gram_kernel(L_ref, A_ref, Bt_ref, S_ref, *, n, rows, precision, emulate):
+def _gram_kernel(L_ref, A_ref, Bt_ref, S_ref, *, n, rows, cols, precision, emulate):
     from jax.experimental.pallas import triton as plt
 
     N, M = L_ref.shape[-1], A_ref.shape[-2]
@@ -1088,24 +1124,33 @@ def _gram_kernel(L_ref, A_ref, Bt_ref, S_ref, *, n, rows, precision, emulate):
     # 255 and spills for C = Ā L⁻ᵀ, S = C Cᵀ with Bt = Cᵀ stored (docs/bench/cpu-s34/screen_variants.py).
     Bt = _dot_p(L, A, 1, 1, precision, emulate)
     S = _dot_p(Bt, Bt, 0, 0, precision, emulate)
-    plt.store(Bt_ref, Bt, mask=_mask2(n, rows, N, M))
-    plt.store(S_ref, S, mask=_mask2(rows, rows, M, M))
+    # columns rows .. cols - 1 (gram_call's cols) are zero in the tiles: Ā's masked rows read as 0
+    plt.store(Bt_ref, Bt, mask=_mask2(n, cols, N, M))
+    plt.store(S_ref, S, mask=_mask2(rows, cols, M, M))
 
 
-def gram_call(L, A, precision="ieee", interpret=None):
+def gram_call(L, A, precision="ieee", interpret=None, cols=None, warps=None):
     """admm._factor's Bt = L⁻¹Āᵀ (B,n,rows) and S = Btᵀ Bt (B,rows,rows) as one kernel per QP, from
-    L⁻¹ (B,n,c), c ≥ n (columns past n, as in _Factor.Lp, are not read), and Ā (B,rows,n)."""
+    L⁻¹ (B,n,c), c ≥ n (columns past n, as in _Factor.Lp, are not read), and Ā (B,rows,n).
+    cols (rows ≤ cols ≤ the tile width 2^⌈log2 rows⌉): Bt (B,n,cols) and S (B,rows,cols) with zero
+    columns past rows, the loop kernel's layout (QPSettings.pad_a_rows=False), so Ā needs no zero
+    rows for them and loop_call no pad pass. warps: Triton warps per program (QPSettings.gram_warps;
+    None: _GRAM_WARPS[precision])."""
     from jax.experimental import pallas as pl
 
     Bn, n = L.shape[0], L.shape[1]
     rows = A.shape[-2]
     N, M = _pow2(n), _pow2(rows)
+    cols = rows if cols is None else int(cols)
+    if not rows <= cols <= M:
+        raise ValueError(f"gram_call: cols={cols} must lie in [rows, tile] = [{rows}, {M}]")
     f32 = jnp.float32
-    interpret, vec, mat, kw = _program_specs(_GRAM_WARPS[precision], interpret)
-    kernel = functools.partial(_gram_kernel, n=n, rows=rows, precision=precision, emulate=bool(interpret))
+    interpret, vec, mat, kw = _program_specs(_GRAM_WARPS[precision] if warps is None else int(warps), interpret)
+    kernel = functools.partial(_gram_kernel, n=n, rows=rows, cols=cols, precision=precision,
+                               emulate=bool(interpret))
     return pl.pallas_call(
         kernel,
-        out_shape=(jax.ShapeDtypeStruct((Bn, n, rows), f32), jax.ShapeDtypeStruct((Bn, rows, rows), f32)),
+        out_shape=(jax.ShapeDtypeStruct((Bn, n, cols), f32), jax.ShapeDtypeStruct((Bn, rows, cols), f32)),
         grid=(Bn,),
         in_specs=[mat(N, N), mat(M, N)],
         out_specs=(mat(N, M), mat(M, M)),
