@@ -710,7 +710,7 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
         X11 = chol_inv_blocked(K0[..., :h, :h], leaf, shift=sig, products=products)
         L21, Sch = fused.chol_top_schur(K0, X11, warps=top_warps)
         X22 = chol_inv_blocked(Sch, leaf, shift=sig, products=products)
-        only_padded = gram_cols is not None and gg != "xla" and linv_cols is not None and linv_cols > n
+        only_padded = gram_cols is not None and linv_cols is not None and linv_cols > n   # the Gram kernel reads Lp
         Ls, bad = fused.chol_top_assemble(X11, L21, X22, dK, cols=linv_cols, warps=top_warps,
                                           padded_only=only_padded)
         if only_padded:

@@ -588,7 +588,7 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
     if narrow:
         widths = (S.shape[-1], Bt.shape[-1], Linv.shape[-1])
         for name, w, lo, hi in (("S", widths[0], m, M), ("Bt", widths[1], m, M), ("Linv", widths[2], n, N)):
-            if not (lo <= w <= hi and w % 4 == 0 or w in (lo, hi)):
+            if not (lo <= w <= hi and (w % 4 == 0 or w == lo)):
                 raise ValueError(f"loop_call(narrow=True): {name} has {w} columns; need a multiple of 4 "
                                  f"in [{lo}, {hi}] (or exactly {lo})")
         mats = (S.astype(f32), Bt.astype(f32), Linv.astype(f32))
