@@ -47,6 +47,18 @@ def reduce_qps(P, q, A, l, u, eq):
     return Pw, qw, Aw, li - s, ui - s, Z, xp, d.min(-1) / d.max(-1)
 
 
+def reduce_prescaled(P, q, A, l, u, eq, ruiz_iters, start=None):
+    """reduce_qps in the full QP's Ruiz coordinates: x = D x̄, P̄ = cDPD, q̄ = cDq, Ā = EAD, and
+    the bounds scaled by E. The reduced QP in w is that of c·f(x) (same minimiser); the returned
+    Z and x_p map w back to raw x (x = D (x̄_p + Z̄ w)), so callers use them as reduce_qps's."""
+    import jax.numpy as jnp
+    from mjx_loco.qp.admm import _ruiz
+
+    Pb, qb, Ab, D, E, c = _ruiz(P, q, A, ruiz_iters, start=start)
+    Pw, qw, Aw, lw, uw, Z, xp, ratio = reduce_qps(Pb, qb, Ab, l * E, u * E, eq)
+    return Pw, qw, Aw, lw, uw, D[..., None] * Z, D * xp, ratio, (D, E, c)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--pool", type=int, default=256)
@@ -55,6 +67,15 @@ def main(argv=None):
     p.add_argument("--reduce64", action="store_true",
                    help="build the reduced QPs in float64 (then cast to float32 for the solve): "
                         "separates the reduction's rounding from the ADMM's behaviour")
+    p.add_argument("--prescale", type=int, default=0,
+                   help="eliminate in the full QP's Ruiz-scaled coordinates (this many Ruiz steps from "
+                        "the identity, admm._ruiz): Z is then orthonormal in scaled units, not in raw "
+                        "accelerations and forces (session 38's question)")
+    p.add_argument("--prescale-warm", action="store_true",
+                   help="with --prescale N: the current QP's scaling is one Ruiz step from the previous "
+                        "QP's N-step scaling (the controller's warm_scaling protocol), not N from the identity")
+    p.add_argument("--inner-scaling", choices=("default", "off"), default="default",
+                   help="off: the reduced solves run with scaling=0 (the prescale is their only scaling)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     try:
@@ -96,6 +117,10 @@ def main(argv=None):
         if a.reduce64:
             f64 = lambda arrs: tuple(jnp.asarray(x, jnp.float64) for x in arrs)  # noqa: E731
             red_cur, red_old = (f32(reduce_qps(*f64(b.arrays), eq)) for b in (pool, prev))
+        elif a.prescale:
+            red_old = reduce_prescaled(*old, eq, a.prescale)
+            start = red_old[8] if a.prescale_warm else None
+            red_cur = reduce_prescaled(*cur, eq, 1 if a.prescale_warm else a.prescale, start=start)
         else:
             red_cur, red_old = reduce_qps(*cur, eq), reduce_qps(*old, eq)
         out["r1_diag_ratio_min"] = float(np.min(np.asarray(red_cur[7])))
@@ -104,25 +129,50 @@ def main(argv=None):
             Z, xp = red_cur[5], red_cur[6]
             back = (lambda w: np.asarray(xp + jnp.einsum("bij,bj->bi", Z, w))) if form == "reduced" \
                 else (lambda x: np.asarray(x))
-            cold = solve(*qc, QPSettings())
+            inner = dict(scaling=0, warm_scaling=False) if (form == "reduced" and a.inner_scaling == "off") else {}
+            cold = solve(*qc, dataclasses.replace(QPSettings(), **inner).validate())
             out["rows"][f"{form}/cold"] = _stats(back(cold.x)[keep], r_ref.x[keep], np.asarray(cold.flags)[keep])
-            prev_sol = solve(*qo, QPSettings())      # the previous ms: cold solution of the perturbed QP
+            prev_sol = solve(*qo, dataclasses.replace(QPSettings(), **inner).validate())      # the previous ms: cold solution of the perturbed QP
             wx = prev_sol.x
             if form == "reduced":   # w = Zᵀ(x − x_p) with the current Z, x_p (x from the previous basis)
                 x_prev = red_old[6] + jnp.einsum("bij,bj->bi", red_old[5], prev_sol.x)
-                wx = jnp.einsum("bji,bj->bi", Z, x_prev - xp)
+                # least squares (ZᵀZ) w = Zᵀ (x − x_p): Zᵀ (x − x_p) when Z is orthonormal, and
+                # the right map when --prescale makes Z = D Z̄
+                ZtZ = jnp.einsum("bki,bkj->bij", Z, Z)
+                wx = jnp.linalg.solve(ZtZ, jnp.einsum("bji,bj->bi", Z, x_prev - xp)[..., None])[..., 0]
             warm = QPWarmStart(x=wx, z=prev_sol.z, y=prev_sol.y, rho=jnp.full_like(prev_sol.rho, rho),
                                scale_d=prev_sol.scale_d, scale_e=prev_sol.scale_e, scale_c=prev_sol.scale_c)
             for k in iters:
-                st = dataclasses.replace(controller_qp_settings(), iters=k).validate()
+                st = dataclasses.replace(controller_qp_settings(), iters=k, **inner).validate()
                 sol = solve(*qc, st, warm=warm)
-                out["rows"][f"{form}/warm{k}"] = _stats(back(sol.x)[keep], r_ref.x[keep], np.asarray(sol.flags)[keep])
+                r = _stats(back(sol.x)[keep], r_ref.x[keep], np.asarray(sol.flags)[keep])
+                if form == "full":
+                    r["prim_res_median"] = float(np.median(np.asarray(sol.prim_res)))
+                    r["prim_res_p90"] = float(np.quantile(np.asarray(sol.prim_res), 0.9))
+                    r["dual_res_median"] = float(np.median(np.asarray(sol.dual_res)))
+                out["rows"][f"{form}/warm{k}"] = r
+        # QPSettings.eq_rows (the solver's own elimination, session 38): the full QPs, the full
+        # warm start (the previous ms's cold solution), the controller's settings plus eq_rows
+        prev_sol = solve(*old, QPSettings())
+        warm = QPWarmStart(x=prev_sol.x, z=prev_sol.z, y=prev_sol.y, rho=jnp.full_like(prev_sol.rho, rho),
+                           scale_d=prev_sol.scale_d, scale_e=prev_sol.scale_e, scale_c=prev_sol.scale_c)
+        for k in iters:
+            st = dataclasses.replace(controller_qp_settings(), iters=k, eq_rows=int(eq.sum())).validate()
+            sol = solve(*cur, st, warm=warm)
+            r = _stats(np.asarray(sol.x)[keep], r_ref.x[keep], np.asarray(sol.flags)[keep])
+            r["prim_res_median"] = float(np.median(np.asarray(sol.prim_res)))
+            r["prim_res_p90"] = float(np.quantile(np.asarray(sol.prim_res), 0.9))
+            r["dual_res_median"] = float(np.median(np.asarray(sol.dual_res)))
+            out["rows"][f"eq_rows/warm{k}"] = r
     print(f"min over QPs of min|diag R1| / max|diag R1|: {out['r1_diag_ratio_min']:.2e}")
-    print("| form / setting | err median | err p99 | err max | non-finite | not converged |")
-    print("|---|---|---|---|---|---|")
+    print("| form / setting | err median | err p99 | err max | non-finite | not converged | prim_res median / p90 "
+          "| dual_res median |")
+    print("|---|---|---|---|---|---|---|---|")
+    fmt = lambda r, f: f"{r[f]:.1e}" if f in r else "-"     # noqa: E731
     for key, r in out["rows"].items():
         print(f"| {key} | {r['err_median']:.1e} | {r['err_p99']:.1e} | {r['err_max']:.1e} | {r['nonfinite']} | "
-              f"{r['flag_counts']['not_converged']} |")
+              f"{r['flag_counts']['not_converged']} | {fmt(r, 'prim_res_median')} / {fmt(r, 'prim_res_p90')} | "
+              f"{fmt(r, 'dual_res_median')} |")
     if a.out:
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)

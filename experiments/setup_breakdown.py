@@ -77,9 +77,10 @@ def ruiz_rewriting(P, q, A, iters):
     return jax.lax.fori_loop(0, iters, step, (P, q, A, jnp.ones((B, n)), jnp.ones(A.shape[:2]), one))
 
 
-def random_qps(B, n, m, seed=0):
+def random_qps(B, n, m, seed=0, n_eq=None):
     """B float32 QPs (256 distinct, tiled): P = GGᵀ/n + 0.01 I, a feasible box around A x* with
-    the first m // 6 rows equalities and the next m // 6 free below. The probes' common input."""
+    the first m // 6 rows equalities (or the first `n_eq`) and the next m // 6 free below. The
+    probes' common input."""
     rng = np.random.default_rng(seed)
     G = rng.normal(size=(256, n, n))
     P = G @ np.swapaxes(G, 1, 2) / n + 1e-2 * np.eye(n)
@@ -88,8 +89,9 @@ def random_qps(B, n, m, seed=0):
     ax = np.einsum("bij,bj->bi", A, rng.normal(size=(256, n)))
     lo, hi = ax - rng.uniform(0.1, 1, (256, m)), ax + rng.uniform(0.1, 1, (256, m))
     kq = m // 6
-    lo[:, :kq] = hi[:, :kq] = ax[:, :kq]
-    lo[:, kq:2 * kq] = -np.inf
+    ke = kq if n_eq is None else n_eq
+    lo[:, :ke] = hi[:, :ke] = ax[:, :ke]
+    lo[:, ke:ke + kq] = -np.inf
     idx = np.arange(B) % 256
     return tuple(jnp.asarray(x[idx], jnp.float32) for x in (P, q, A, lo, hi))
 

@@ -41,6 +41,9 @@ with K0 in it (`scalek`, QPSettings.factor_k_in_scale), IEEE and 3xTF32.
 `scale` is the scale kernel as the controller runs it; `scale_k` is session 30's K mode of it (the
 factor's K0 by an in-kernel dot: it spilled ~10 kB a thread and ran the solve 3.6x slower), only
 with --fused-from a copy that has it (docs/bench/h200-s30/K_scale_kernel_K0.patch applied).
+`scale_rho` is the scale kernel writing diag(ρ)Ā (scale_call's rho_rows), as the controller's GPU
+program runs it, and with QPSettings.eq_rows=14's zero rows (`scale_rho_eq14`); `loop_eq` is the loop
+kernel with eq_rows=14 (fused._loop_kernel_eq) at the narrow widths.
 """
 from __future__ import annotations
 
@@ -53,7 +56,8 @@ import subprocess
 import sys
 import time
 
-KERNELS = ("fused_loop", "fused_loop_narrow", "scale", "scale_k", "chol_top", "chol_top_halves", "factor_gemms", "chain", "matvec", "rowloop", "factor", "factor_loop")
+KERNELS = ("fused_loop", "fused_loop_narrow", "scale", "scale_k", "scale_rho", "chol_top", "chol_top_halves", "factor_gemms",
+           "loop_eq", "chain", "matvec", "rowloop", "factor", "factor_loop")
 # session 13's factor kernel and one-kernel solve, removed in session 14: only from a copy of
 # qp/fused.py that has them (`git show cf4c826:mjx_loco/qp/fused.py`, passed as --fused-from)
 _OLD_KERNELS = {"factor": "factor_call", "factor_loop": "factor_loop_call"}
@@ -195,8 +199,8 @@ def _matvec_call(N, rolled):
 def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     """{name: (fn, argument shapes, num_warps, module names)}: what each kernel choice compiles.
     `module names`: the Triton modules its lowering makes, in order."""
-    fused = (_fused_module(fused_from) if {"fused_loop", "fused_loop_narrow", "scale", "scale_k", "chol_top", "chol_top_halves", "factor_gemms",
-                      *_OLD_KERNELS} & set(kernels)
+    fused = (_fused_module(fused_from) if {"fused_loop", "fused_loop_narrow", "scale", "scale_k", "scale_rho", "chol_top",
+                                           "chol_top_halves", "factor_gemms", "loop_eq", *_OLD_KERNELS} & set(kernels)
              else None)
 
     vec_n, vec_m = (B, n), (B, m)
@@ -226,6 +230,24 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
             fn = lambda P, q, A, d, e, c, lo, hi, r: fused.scale_call(  # noqa: E731
                 P, q, A, (d, e, c), 1, True, interpret=False, k_rows=(lo, hi, r, st))
             out["scale_k"] = (fn, scale_shapes + [vec_m, vec_m, (B,)], fused._SCALE_WARPS, ("scale_k",))
+    # the scale kernel as the controller's GPU program runs it since session 33 (it also writes diag(ρ)Ā,
+    # scale_call's rho_rows), and with QPSettings.eq_rows=14's ρ = 0 on the first 14 rows (session 38)
+    if "scale_rho" in kernels:
+        for k_eq, sfx in ((0, ""), (14, "_eq14")):
+            fn = lambda P, q, A, d, e, c, lo, hi, r, k_eq=k_eq: fused.scale_call(  # noqa: E731
+                P, q, A, (d, e, c), 1, True, interpret=False,
+                rho_rows=(lo, hi, r, 1e3, 1e-6, 1e20, 1e-4) + ((k_eq,) if k_eq else ()))
+            out["scale_rho" + sfx] = (fn, [(B, n, n), vec_n, (B, m, n), vec_n, vec_m, (B,), vec_m, vec_m, (B,)],
+                                      fused._SCALE_WARPS, ("scale_rho" + sfx,))
+    # QPSettings.eq_rows (session 38): the loop kernel with the first 14 rows kept exactly
+    # (fused._loop_kernel_eq), at the controller's narrow widths
+    if "loop_eq" in kernels:
+        k_eq, w4 = 14, (lambda k: -(-k // 4) * 4)
+        fn = lambda S, Bt, L, q, xc, z, y, rv, lo, hi, sig, b: fused.loop_call(  # noqa: E731
+            S, Bt, L, q, xc, z, y, rv, lo, hi, sig[:, 0], st, interpret=False, narrow=True, eq=(k_eq, b))
+        vec_i = (B, m - k_eq)
+        out["loop_eq"] = (fn, [(B, m, w4(m)), (B, n, w4(m)), (B, n, w4(n)), vec_n, vec_n, vec_i, vec_i, vec_i, vec_i,
+                               vec_i, (B, 1), (B, k_eq)], st.pallas_warps, ("loop_eq",))
     # the top level of the blocked Cholesky-inverse (admm._factor with QPSettings.factor_top="pallas"):
     # kernel A (L21 and the Schur complement), kernel B (X21, the check, the fallback, L⁻¹ and its
     # copy padded to the loop kernel's tile)

@@ -139,6 +139,9 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=16384)
     ap.add_argument("--n", type=int, default=38)
     ap.add_argument("--m", type=int, default=42)
+    ap.add_argument("--eq", type=int, default=None,
+                    help="leading equality rows of the random QPs (default m // 6; the controller's "
+                         "closed-chain single-stance QPs have 14 of 42, for QPSettings.eq_rows)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--loops", default="pallas,xla", help="comma-separated QPSettings.loop values")
     ap.add_argument("--ways", default="bench,jit_full,jit_x,stream",
@@ -186,11 +189,13 @@ def main(argv=None):
         raise SystemExit(f"--alternate {a.alternate} must be >= 0")
     configs = [(lp, ps, v) for lp in loops for ps in (passes or [None]) for v in (variants or [None])]
     B = a.batch
-    P, q, A, lo, hi = random_qps(B, a.n, a.m)
+    if a.eq is not None and not 0 <= a.eq <= min(a.n, a.m):
+        raise SystemExit(f"--eq {a.eq} must be in [0, min(n, m)] = [0, {min(a.n, a.m)}]")
+    P, q, A, lo, hi = random_qps(B, a.n, a.m, n_eq=a.eq)
     prev = jax.block_until_ready(solve(P, q, A, lo, hi, admm.QPSettings.warm(50)))
     wargs = (P, q, A, lo, hi, prev.x, prev.z, prev.y, jnp.full_like(prev.rho, 0.01), prev.scale_d,
              prev.scale_e, prev.scale_c)
-    out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": B, "n": a.n, "m": a.m,
+    out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": B, "n": a.n, "m": a.m, "eq": a.eq,
            "reps": a.reps, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rows": {}}
 
     def save():

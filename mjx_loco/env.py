@@ -185,24 +185,28 @@ class EnvConfig:
                 tick_iters: Optional[int] = None, ruiz: Optional[int] = None,
                 warm_scaling: Optional[bool] = None, triangular: Optional[str] = None,
                 loop: Optional[str] = None, warps: Optional[int] = None,
-                matvec: Optional[str] = None) -> "EnvConfig":
+                matvec: Optional[str] = None, eq_rows: Optional[int] = None) -> "EnvConfig":
         """A copy with the per-ms solve's settings changed; the tick solve (`qp_tick`) follows
         `qp` in everything but its iteration count and equilibration (tsid.tick_qp_settings).
         tick_iters = 0 drops the separate tick solve (that ms then uses `qp`). ruiz / warm_scaling /
         triangular / loop / warps / matvec set QPSettings.scaling / .warm_scaling / .triangular /
-        .loop / .pallas_warps (Triton warps per program of the QP kernels) / .matvec.
+        .loop / .pallas_warps (Triton warps per program of the QP kernels) / .matvec; eq_rows sets
+        QPSettings.eq_rows (the QP's leading equalities kept exactly; at most
+        TSIDModel.eq_rows(cfg.tsid), which LocoEnv checks: 14 on the closed chain's default QP).
         One-line UsageError on bad values."""
         check(iters is None or (isinstance(iters, int) and iters >= 0), f"qp iters {iters!r} must be an int >= 0")
         check(tick_iters is None or (isinstance(tick_iters, int) and tick_iters >= 0),
               f"qp tick iters {tick_iters!r} must be an int >= 0 (0 = as every ms)")
         check(backend is None or backend in QP_BACKENDS, f"unknown qp backend {backend!r}; allowed: {', '.join(QP_BACKENDS)}")
         check(ruiz is None or (isinstance(ruiz, int) and ruiz >= 0), f"qp ruiz steps {ruiz!r} must be an int >= 0")
+        check(eq_rows is None or (isinstance(eq_rows, int) and eq_rows >= 0),
+              f"qp eq_rows {eq_rows!r} must be an int >= 0")
         check(not (warm_scaling and backend in ("pallas", "auto")),
               f"qp warm scaling is XLA-only; got backend {backend!r} (the fused kernel equilibrates from the identity)")
         qp = self.qp
         sc = {k: v for k, v in (("iters", iters), ("scaling", ruiz), ("warm_scaling", warm_scaling),
                                 ("triangular", triangular), ("loop", loop), ("pallas_warps", warps),
-                                ("matvec", matvec))
+                                ("matvec", matvec), ("eq_rows", eq_rows))
               if v is not None}
         if sc:
             qp = dataclasses.replace(qp, **sc).validate()
@@ -397,6 +401,12 @@ class TSIDController:
     def __init__(self, cfg: "EnvConfig", m: mujoco.MjModel, info: R.RobotInfo):
         self.tm = tsid_lib.make_tsid_model(m, info)
         self.tcfg, self.qp, self.qp_reset = cfg.tsid, cfg.qp, cfg.qp_reset
+        most = self.tm.eq_rows(cfg.tsid)
+        for name, st in (("qp", cfg.qp), ("qp_tick", cfg.qp_tick)):
+            # rows past the leading equalities must never be taken as equalities (l = u read as b̄)
+            check(st is None or st.eq_rows <= most,
+                  f"EnvConfig.{name}.eq_rows={getattr(st, 'eq_rows', 0)}: this QP has {most} leading equality rows "
+                  f"of full rank (TSIDModel.eq_rows); allowed 0..{most}")
         self.base = tsid_lib.TSIDRefs.standing(info, cfg.nominal_height)
         self.solve_fn = None   # None: mjx_loco.qp.solve; the benchmark swaps in a no-op to time assembly
 
@@ -923,6 +933,9 @@ def add_qp_cli(p) -> None:
                    help="Triton warps per program of the QP kernels (QPSettings.pallas_warps: 1, 2, 4, 8, 16 or 32)")
     p.add_argument("--qp-matvec", default=None, choices=QP_MATVECS,
                    help="QPSettings.matvec (speed only; symmetric: the loop kernel's paired S w / Sᵀ w form)")
+    p.add_argument("--qp-eq-rows", type=int, default=None,
+                   help="QPSettings.eq_rows: the QP's leading equality rows kept exactly in every ADMM step "
+                        "(0 = off, the default; at most TSIDModel.eq_rows, 14 on the closed chain)")
 
 
 def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
@@ -931,7 +944,7 @@ def with_qp_cli(cfg: "EnvConfig", args) -> "EnvConfig":
           f"unknown --qp-backend {args.qp_backend!r}; allowed: {', '.join(QP_BACKENDS)}")
     cfg = cfg.with_qp(iters=args.qp_iters, backend=args.qp_backend, tick_iters=args.qp_tick_iters,
                       ruiz=args.qp_ruiz, warm_scaling=args.qp_warm_scaling, triangular=args.qp_triangular,
-                      loop=args.qp_loop, warps=args.qp_warps, matvec=args.qp_matvec)
+                      loop=args.qp_loop, warps=args.qp_warps, matvec=args.qp_matvec, eq_rows=args.qp_eq_rows)
     if args.single_stance is not None:
         cfg = cfg.with_tsid(single_stance=args.single_stance)
     return cfg

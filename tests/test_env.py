@@ -283,11 +283,26 @@ def test_with_qp_keeps_the_tick_solve_in_step():
     assert c.with_qp(tick_iters=0).with_qp(tick_iters=120).qp_tick.iters == 120
     g = c.with_qp(warps=4, matvec="einsum")       # --qp-warps / --qp-matvec: both solves
     assert (g.qp.pallas_warps, g.qp_tick.pallas_warps, g.qp_tick.matvec) == (4, 4, "einsum")
+    h = c.with_qp(eq_rows=14)                     # --qp-eq-rows: both solves (LocoEnv checks the count)
+    assert (h.qp.eq_rows, h.qp_tick.eq_rows, c.qp.eq_rows) == (14, 14, 0)
     for kw, msg in (({"iters": -1}, "qp iters -1 must be"), ({"tick_iters": -2}, "qp tick iters -2 must be"),
+                    ({"eq_rows": -1}, "qp eq_rows -1 must be an int >= 0"),
                     ({"backend": "cuda"}, "qp backend 'cuda'; allowed"),
                     ({"loop": "lanes"}, "QPSettings.loop='lanes'; allowed: xla, pallas, auto$")):
         with pytest.raises(UsageError, match=msg):
             c.with_qp(**kw)
+
+
+def test_eq_rows_past_the_leading_equalities_is_an_error(env):
+    """QPSettings.eq_rows would read an inequality row's l as its right-hand side: the controller
+    refuses more than TSIDModel.eq_rows (14 on the closed chain's single-stance soft QP)."""
+    from mjx_loco import robot
+    from mjx_loco.env import TSIDController
+    info = robot.robot_info(env.m)
+    assert TSIDController(env.cfg.with_qp(eq_rows=14), env.m, info).qp.eq_rows == 14
+    with pytest.raises(UsageError, match=r"EnvConfig.qp.eq_rows=15: this QP has 14 leading equality rows of full "
+                                         r"rank \(TSIDModel.eq_rows\); allowed 0..14"):
+        TSIDController(env.cfg.with_qp(eq_rows=15), env.m, info)
 
 
 def test_residual_trace_row_groups_cover_the_qp(env):

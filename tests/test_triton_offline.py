@@ -34,8 +34,9 @@ def test_bad_input_is_a_one_line_error_and_overwrites_nothing(tmp_path):
     r = subprocess.run([sys.executable, tool, "--kernels", "lanes"], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2
     assert r.stderr.strip() == ("triton_offline: --kernels has 'lanes'; allowed: fused_loop, fused_loop_narrow, "
-                                "scale, scale_k, "
-                                "chol_top, chol_top_halves, factor_gemms, chain, matvec, rowloop, factor, factor_loop")
+                                "scale, scale_k, scale_rho, "
+                                "chol_top, chol_top_halves, factor_gemms, loop_eq, chain, matvec, rowloop, factor, "
+                                "factor_loop")
     (tmp_path / "triton_offline.json").write_text("{}")
     r = subprocess.run([sys.executable, tool, "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
     assert r.returncode == 2 and (tmp_path / "triton_offline.json").read_text() == "{}"

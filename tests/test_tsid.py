@@ -396,3 +396,27 @@ def test_soft_contact_mode(setup):
     qs, _ = build_soft(mjx.put_data(S.m, d), refs, jnp.ones(2))
     assert cut(qh).startswith("primal infeasible")
     assert cut(qs) == "solved"
+
+
+@pytest.mark.parametrize("mode,single", [("hard", False), ("soft", False), ("soft", True), ("hard", True)])
+def test_eq_rows_are_the_leading_full_rank_equalities(setup, mode, single):
+    """TSIDModel.eq_rows (the most QPSettings.eq_rows may keep exactly): in build_qp's QPs those
+    leading rows have l = u and full row rank, at double and single support and in flight, and
+    they are all the leading equalities that always have full rank (both feet's hard stance rows
+    are zero on a swing foot)."""
+    import dataclasses
+
+    S = setup
+    cfg = dataclasses.replace(CFG, contact_mode=mode, single_stance=single)
+    k = S.tm.eq_rows(cfg)
+    ua, nl = len(S.info.unactuated_dofs), S.tm.n_lambda
+    assert k == (ua if (mode == "hard" and not single) else ua + (6 if mode == "hard" else 0) + nl)
+    d, refs = S.random_state(3)
+    stances = [(1.0, 0.0), (0.0, 1.0)] if single else [(1.0, 1.0), (1.0, 0.0), (0.0, 0.0)]
+    for stance in stances:
+        qp, _ = S.builder(cfg)(S.prep(mjx.put_data(S.m, d)), refs, jnp.array(stance))
+        A, l, u = (np.asarray(a, np.float64) for a in (qp.A, qp.l, qp.u))
+        np.testing.assert_array_equal(l[:k], u[:k])
+        assert np.linalg.matrix_rank(A[:k]) == k, stance
+        if mode == "hard" and not single and stance != (1.0, 1.0):
+            assert np.linalg.matrix_rank(A[:k + 12]) < k + 12      # a swing foot's zero rows

@@ -224,6 +224,16 @@ class TSIDModel:
         per_point = 5 if cfg.normal_rows else 4
         return len(i.unactuated_dofs) + hard + self.n_lambda + per_point * self.force_points(cfg) + i.nu
 
+    def eq_rows(self, cfg: "TSIDConfig") -> int:
+        """How many of the QP's leading rows are equalities of full row rank at every state, the
+        most QPSettings.eq_rows may keep exactly (build_qp's row order): the unactuated dynamics
+        rows, then with contact_mode='hard' the stance rows, then the loop closure. Both feet's hard
+        stance rows are zero on a swing foot (dependent), so there only the dynamics rows count."""
+        ua = len(self.info.unactuated_dofs)
+        if cfg.contact_mode == "hard" and not cfg.single_stance:
+            return ua
+        return ua + (6 if cfg.contact_mode == "hard" else 0) + self.n_lambda
+
 
 def make_tsid_model(m: mujoco.MjModel, info: Optional[RobotInfo] = None) -> TSIDModel:
     info = robot_info(m) if info is None else info

@@ -249,6 +249,25 @@ class QPSettings:
     # policy steps whose worst ms had a primal residual ≤ 1e-3 fell from 0.825 to 0.773, so nothing
     # sets it until a second run settles that.
     factor_halves: str = "off"
+    # The first `eq_rows` rows of A are equalities (l = u; u is not read), kept exactly in every
+    # x-update instead of iterated on with ρ_eq: the ADMM then runs on the other m − eq_rows rows
+    # only (the x-update of OSQP's splitting with Ēx = b̄ as a hard constraint, which is the ADMM
+    # of the QP reduced to Ēx = b̄'s null space). 0: off (every row is iterated on, OSQP's way).
+    # How (admm._eliminate): K = P̄ + σI + Ā_inᵀdiag(ρ)Ā_in is factored as before (ρ = 0 on the
+    # equality rows), and with Q_e an orthonormal basis of L⁻¹Ēᵀ (from the Cholesky of its Gram
+    # block of S), the inequality rows' L⁻¹Āᵀ and L⁻¹ are projected off span(Q_e); the loop then
+    # runs unchanged on m − eq_rows rows (the loop kernel's tile: 32 rows instead of 64 for the
+    # controller's 42 with 14 equalities; fused._loop_kernel_eq makes the elimination in registers).
+    # The equality rows' y is the x-update's multiplier λ.
+    # Why (sessions 38-39, CPU): on 128 closed-chain single-stance controller QPs with bench.qp's
+    # warm protocol (experiments/eq_elim.py --prescale 10), the median error against OSQP at 50
+    # iterations fell from 6.7e-3 to 2.2e-4 (p99 6.2e-2 to 4.2e-2).
+    # Costs: in float32 the elimination's rounding is ε·cond(S_ee)·‖x‖ (cond(S_ee) ~1e4 there), so
+    # the equality rows are met to ~1e-3 of ‖b̄‖ (median 2e-3 on 48 such QPs, max 7e-2 with the
+    # loop kernel), where the full solve's ρ_eq meets them to ~1e-6. Needs the warm setting (no ρ
+    # update within the iterations, no polishing); rows dependent at float32's precision (pivot
+    # of S_ee < fused.EQ_PIVOT_MIN·ε·max diag) give a finite solve flagged FLAG_FACTOR_FAILED.
+    eq_rows: int = 0
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
     # GPU when the settings allow it, else xla. Same algorithm, same results up to rounding.
@@ -329,10 +348,13 @@ class QPSettings:
         """A copy on `backend`. The fused kernel takes no start scaling, so moving a
         warm_scaling setting to "pallas"/"auto" restores OSQP's equilibration (10 steps from the
         identity), which the kernel does in registers: 13 % of its operation count
-        (bench.qp.fused_floor) and no extra memory traffic."""
+        (bench.qp.fused_floor) and no extra memory traffic. It iterates on every row, so moving an
+        eq_rows setting to "pallas" sets eq_rows = 0 ("auto" keeps it and runs on XLA)."""
         kw = {"backend": backend}
         if backend != "xla" and self.warm_scaling:
             kw.update(warm_scaling=False, scaling=10)
+        if backend == "pallas" and self.eq_rows:
+            kw.update(eq_rows=0)
         return dataclasses.replace(self, **kw).validate()
 
     def validate(self) -> "QPSettings":
@@ -394,6 +416,15 @@ class QPSettings:
             bad(f"QPSettings.narrow_cols={self.narrow_cols!r}; must be True or False")
         if self.factor_halves not in HALVES:
             bad(f"QPSettings.factor_halves={self.factor_halves!r}; allowed: {', '.join(HALVES)}")
+        if not (isinstance(self.eq_rows, int) and self.eq_rows >= 0):
+            bad(f"QPSettings.eq_rows={self.eq_rows!r}; must be an int >= 0")
+        if self.eq_rows and (any(k < self.iters for k in self.rho_updates) or self.polish_rounds):
+            bad(f"QPSettings.eq_rows={self.eq_rows} needs the warm setting (no ρ update within the iterations, "
+                f"no polishing); got rho_updates={self.rho_updates!r} with iters={self.iters}, polish_rounds="
+                f"{self.polish_rounds} (use QPSettings.warm(k, eq_rows=...))")
+        if self.eq_rows and self.backend == "pallas":
+            bad(f"QPSettings.eq_rows={self.eq_rows} runs on the XLA backend (with its loop kernel); got "
+                f"backend='pallas' (use backend='xla')")
         if not (isinstance(self.factor_leaf, int) and 2 <= self.factor_leaf <= 64):
             bad(f"QPSettings.factor_leaf={self.factor_leaf!r}; must be an int in [2, 64]")
         if not isinstance(self.p_symmetric, bool):
@@ -773,6 +804,67 @@ def _factor(P, q, xc, A, rho_vec, sigma, max_cond, triangular="trsm", products="
     return _Factor(S=S, cvec=cvec, Linv=Linv, Bt=Bt, b=b, sig=sig, bad=bad, Lp=Lp)
 
 
+def _eq_pivot_bad(Xe, dmax):
+    """(B,) S_ee = LLᵀ has a pivot L_jj² < EQ_PIVOT_MIN·ε·dmax; Xe = L⁻¹, so L_jj² = 1/Xe_jj²."""
+    from mjx_loco.qp.fused import EQ_PIVOT_MIN
+    d2 = jnp.max(jnp.square(jnp.diagonal(Xe, axis1=-2, axis2=-1)), axis=-1)
+    return d2 * dmax * (EQ_PIVOT_MIN * jnp.finfo(Xe.dtype).eps) > 1.0
+
+
+class _Elim(struct.PyTreeNode):
+    """What admm._eliminate keeps to map the reduced iteration back (QPSettings.eq_rows)."""
+    xp: jax.Array     # (B, n)    x_p = K⁻¹Ēᵀ(ĒK⁻¹Ēᵀ)⁻¹b̄, a point on Ēx = b̄
+    s: jax.Array      # (B, mi)   Ā_in x_p: the inequality rows' shift
+    T1: jax.Array     # (B, k, mi) Q_eᵀ L⁻¹Ā_inᵀ
+    T2: jax.Array     # (B, k, n)  Q_eᵀ L⁻¹
+    Xe: jax.Array     # (B, k, k)  chol(Ē K⁻¹ Ēᵀ)⁻¹
+    c0: jax.Array     # (B, k)     X_e b̄
+
+
+def _eliminate(F: _Factor, k, m, beq, products="einsum"):
+    """QPSettings.eq_rows: the factor of the rows past the first k, with the first k (equalities
+    Ēx = b̄) kept exactly in every x-update. F was made with ρ = 0 on the first k rows, so
+    K = P̄ + σI + Ā_inᵀdiag(ρ)Ā_in, and F.Bt = L⁻¹Āᵀ, F.S = (L⁻¹Āᵀ)ᵀ(L⁻¹Āᵀ) hold every row.
+
+    The x-update with the hard constraint is x̃ = K⁻¹(r − Ēᵀλ) with Ēx̃ = b̄. In L⁻¹'s coordinates
+    that is the projection off span(L⁻¹Ēᵀ) = span(Q_e), Q_e = (L⁻¹Ēᵀ)X_eᵀ orthonormal for
+    X_e = chol(S_ee)⁻¹ (S_ee = ĒK⁻¹Ēᵀ, the equality block of S). With Π = I − Q_eQ_eᵀ the condensed
+    iteration on the inequality rows keeps its form with L⁻¹ → ΠL⁻¹, L⁻¹Ā_inᵀ → ΠL⁻¹Ā_inᵀ, S → their
+    Gram, in the coordinates d = x − x_p, where x_p = K⁻¹ĒᵀS_ee⁻¹b̄ solves Ēx = b̄; the inequality
+    rows shift by s = Ā_in x_p. Since KX = ĒᵀS_ee⁻¹b̄ for X = x_p, the shifted linear cost's ΠL⁻¹
+    image is ΠL⁻¹(q̄ − σx_p − Ā_inᵀ(ρ∘s)), which _solve_flat hands the loop as its q.
+
+    Returns (F', _Elim, bad): F' on the m − k inequality rows (S', Bt', Linv' = ΠL⁻¹, dense; b and
+    cvec left for the caller's _set_q), and bad (B,) where S_ee was not numerically positive
+    definite (dependent equality rows): there Q_e = 0, the rows are not enforced, the QP is flagged."""
+    Linv = F.Linv
+    n = Linv.shape[-1]
+    Bt = F.Bt[..., :m]
+    S = F.S[..., :m, :m]
+    Bte, Bti = Bt[..., :k], Bt[..., k:]
+    See, Sei = S[..., :k, :k], S[..., :k, k:]
+    # a relative shift keeps the Cholesky finite on exactly dependent rows (then caught below)
+    dmax = jnp.max(jnp.abs(jnp.diagonal(See, axis1=-2, axis2=-1)), axis=-1)
+    shift = jnp.finfo(See.dtype).eps * dmax
+    Xe = chol_inv_blocked(See, 8, shift=shift, products=products)
+    bad = ~jnp.all(jnp.isfinite(Xe), axis=(-2, -1)) | _eq_pivot_bad(Xe, dmax)
+    Xe = jnp.where(bad[:, None, None], 0.0, Xe)
+    tr = lambda a: jnp.swapaxes(a, -1, -2)                                          # noqa: E731
+    mm = lambda a, b: _abt(a, tr(b), products)                                      # noqa: E731
+    T1 = mm(Xe, Sei)                                     # Q_eᵀ Bt_in (k, mi)
+    Qe = _abt(Bte, Xe, products)                         # (n, k)
+    Bt2 = Bti - mm(Qe, T1)
+    T2 = mm(tr(Qe), Linv)                                # Q_eᵀ L⁻¹ (k, n)
+    L2 = Linv - mm(Qe, T2)
+    # S' as Bt'ᵀBt' (not S_ii − T1ᵀT1): PSD, and consistent with the Bt' that x̃ is recovered from
+    S2 = _abt(tr(Bt2), tr(Bt2), products)
+    c0 = _mv(Xe, beq)
+    xp = _mtv(Linv, _mv(Qe, c0))
+    s = _mtv(T1, c0)
+    return (F.replace(S=S2, Bt=Bt2, Linv=L2, Lp=None, bad=F.bad | bad),
+            _Elim(xp=xp, s=s, T1=T1, T2=T2, Xe=Xe, c0=c0), bad)
+
+
 def _set_q(F: _Factor, q, xc):
     """Same K, new proximal centre: b = L^-1 (q - σ x_c), c = -A K^-1 (q - σ x_c)."""
     b = _mv(F.Linv, q - F.sig[:, None] * xc)
@@ -845,10 +937,48 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             linv_cols = -(-n // 4) * 4 if narrow else N
         if in_cols:
             gram_cols = -(-m // 4) * 4 if narrow else M
+    ke = settings.eq_rows
+    if ke:
+        # the equality rows stay out of K (_eliminate); the scale kernel's diag(ρ)Ā has them at 0 too
+        rho_vec = rho_vec.at[:, :ke].set(0.0)
     F = _factor(Ps, qs, xc, As, rho_vec, settings.sigma, _max_cond(settings, dtype), settings.triangular,
                 settings.factor_products, top, linv_cols, rhoA, gemms, kpre, settings.top_warps, gram_cols,
                 settings.factor_leaf, settings.gram_warps, settings.factor_halves)
     fbad = F.bad
+    cat = lambda a, b: jnp.concatenate([a, b], axis=-1)     # noqa: E731
+    if ke and kernel:
+        # QPSettings.eq_rows on the loop kernel: it makes the elimination from the full S, L⁻¹Āᵀ
+        # and L⁻¹ in registers (fused._loop_kernel_eq), and returns the equality rows' y (λ)
+        beq = ls[:, :ke]
+        zi, yi, ypi, xs, lam, ebad = fused.loop_call(
+            F.S, F.Bt, F.Linv if F.Lp is None else F.Lp, qs, xc, z[:, ke:], y[:, ke:], rho_vec[:, ke:], ls[:, ke:],
+            us[:, ke:], F.sig, settings, narrow=narrow, eq=(ke, beq))
+        return xs, cat(beq, zi), cat(lam, yi), cat(lam, ypi), rho, fbad | ebad
+    if ke:
+        # QPSettings.eq_rows on XLA's loop: iterate on the inequality rows only, in the coordinates
+        # d = x − x_p (_eliminate); everything below runs unchanged on them, and the end maps back
+        big = jnp.asarray(settings.inf_bound, dtype)
+        q_bar, beq = qs, ls[:, :ke]
+        rho_vec, is_eq, is_free = rho_vec[:, ke:], is_eq[:, ke:], is_free[:, ke:]
+        F, ex, _ = _eliminate(F, ke, m, beq, settings.factor_products)
+        fbad = F.bad
+        qs = q_bar - F.sig[:, None] * ex.xp - _mtv(As[:, ke:m], rho_vec * ex.s)
+        ls = jnp.where(ls[:, ke:] <= -big, -big, ls[:, ke:] - ex.s)
+        us = jnp.where(us[:, ke:] >= big, big, us[:, ke:] - ex.s)
+        z, y, y_prev = z[:, ke:] - ex.s, y[:, ke:], y_prev[:, ke:]
+        xc = xc - ex.xp
+        m = m - ke
+        F = _set_q(F, qs, xc)
+
+    def restore(xs, z, y, y_prev):
+        """QPSettings.eq_rows: back to x and all m rows; the equality rows' y is the x-update's
+        multiplier λ = S_ee⁻¹(ĒK⁻¹(σx̃ − q̄ + Ā_inᵀw) − b̄), with x̃ as the proximal centre."""
+        if not ke:
+            return xs, z, y, y_prev
+        xs, z = xs + ex.xp, z + ex.s
+        w = rho_vec * z - y
+        lam = _mtv(ex.Xe, _mv(ex.T1, w) - _mv(ex.T2, q_bar - F.sig[:, None] * xs) - ex.c0)
+        return xs, cat(beq, z), cat(lam, y), cat(lam, y_prev)
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):
         """Segment start: a ρ update (re-estimate, refactor) or a proximal-centre refresh."""
@@ -865,6 +995,8 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             xc = _x_from_w(F, rho_vec * z - y)
             return _set_q(F, qs, xc), rho, rho_vec, fbad
 
+        if ke:      # eq_rows runs no ρ update (validate); the traced branch would not fit its rows
+            return prox(F, rho, rho_vec, fbad)
         if isinstance(is_rho, bool):
             return (rho_update if is_rho else prox)(F, rho, rho_vec, fbad)
         return jax.lax.cond(is_rho, rho_update, prox, F, rho, rho_vec, fbad)
@@ -878,7 +1010,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
         from mjx_loco.qp import fused
         z, y, y_prev, xs = fused.loop_call(F.S, F.Bt, F.Linv if F.Lp is None else F.Lp, qs, xc, z, y, rho_vec, ls,
                                            us, F.sig, settings, narrow=narrow)
-        return xs, z, y, y_prev, rho, fbad
+        return (*restore(xs, z, y, y_prev), rho, fbad)
     elif segs:
         z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, segs[0][1], settings, y_prev)
     if len(rest) > 1 and len({k for _, k in rest}) == 1:
@@ -900,7 +1032,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
             F, rho, rho_vec, fbad = refresh(is_rho, F, z, y, rho, rho_vec, fbad)
             z, y, y_prev = _admm_loop(F, z, y, rho_vec, ls, us, k, settings, y_prev)
     xs = _x_from_w(F, rho_vec * z - y)
-    return xs, z, y, y_prev, rho, fbad
+    return (*restore(xs, z, y, y_prev), rho, fbad)
 
 
 def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=None):
@@ -955,6 +1087,7 @@ def _solve_flat(P, q, A, l, u, wx, wz, wy, wrho, settings: QPSettings, wscale=No
         k_out = ((k_gemms, settings.sigma, _max_cond(settings, dtype))
                  if loop_only and settings.factor_k_in_scale else None)
         rho_rows = ((l, u, rho, settings.rho_eq_scale, settings.rho_min, settings.inf_bound, RHO_TOL)
+                    + ((settings.eq_rows,) if settings.eq_rows else ())
                     if loop_only and (k_gemms == "xla" or k_out) else None)
         Ps, qs, As, D, E, cs, fin_pqa, *rA = fused.scale_call(P_in, q_in, A_in, wscale, settings.scaling,
                                                               settings.p_symmetric, pad_rows=pad_rows,
@@ -1371,6 +1504,9 @@ def solve(P, q, A, l, u, settings: QPSettings = QPSettings(), warm: Optional[Any
     except ValueError:
         raise UsageError(f"solve: batch axes do not broadcast: P {P.shape}, q {q.shape}, A {A.shape}, "
                          f"l {l.shape}, u {u.shape}") from None
+    if settings.eq_rows > min(m, n):
+        raise UsageError(f"QPSettings.eq_rows={settings.eq_rows}: more equality rows than this QP's "
+                         f"m={m} rows or n={n} variables; need eq_rows <= min(m, n)")
     wx = wz = wy = wrho = wscale = None
     if warm is not None:
         if getattr(warm, "z", None) is None or getattr(warm, "y", None) is None:

@@ -89,7 +89,17 @@ def unsupported_reason(settings, dtype) -> str | None:
         return "warm_scaling=True (the fused kernel equilibrates from the identity; QPSettings.with_backend)"
     if jnp.dtype(dtype) != jnp.float32:
         return f"dtype {jnp.dtype(dtype).name} (the fused kernel is float32 only)"
+    if getattr(settings, "eq_rows", 0):
+        return f"eq_rows={settings.eq_rows} (the fused kernel iterates on every row)"
     return None
+
+
+# QPSettings.eq_rows: S_ee's smallest Cholesky pivot must be ≥ EQ_PIVOT_MIN·ε·max diag(S_ee), else
+# the equality rows count as dependent (FLAG_FACTOR_FAILED). Why 25 (float32: cond(S_ee) ≲ 3.4e5):
+# on 64 closed-chain single-stance controller QPs, max diag(S_ee)/min pivot was 1.1e4-2.9e4; with
+# an equality row repeated (or repeated times 1.0001) it was 3.5e6-6.8e6 (session 39). Used by
+# admm._eliminate and _loop_kernel_eq alike.
+EQ_PIVOT_MIN = 25.0
 
 
 def _fin(a):
@@ -548,7 +558,112 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
     plt.store(xo_ref, x_of(z, y, p), mask=rows(xo_ref.shape, n))
 
 
-def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret=None, narrow=False):
+def _loop_kernel_eq(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref, b_ref,
+                    zo_ref, yo_ref, ypo_ref, xo_ref, lo_ref, st_ref, *, n, k, mi, big, iters, prox_every, alpha, sym,
+                    widths):
+    """The loop kernel with the first k rows kept exactly in every x-update (QPSettings.eq_rows): the
+    iterations run on the other mi rows, with S' = Bt'ᵀBt' (Bt' = Bt_in − Bt_e X_eᵀT1, T1 = X_e S_ei,
+    X_e = chol(S_ee)⁻¹), from the factor's full S, L⁻¹Āᵀ and L⁻¹ (admm._eliminate's algebra, made
+    here in registers).
+
+    With w = ρ∘z − y on the mi rows, the x-update's multiplier of Ēx = b̄ is
+    λ = S_ee⁻¹(S_ei w + c_e − b̄) = X_eᵀ(T1 w + h), h = X_e(c_e − b̄), where c = −(L⁻¹Āᵀ)ᵀb over all
+    rows (b = L⁻¹(q − σx_c), c_e its first k entries). Then z̃ = S' w + c_in − T1ᵀh on the mi rows, and
+    x̃ = L⁻ᵀ(L⁻¹Ā_inᵀw − L⁻¹Ēᵀλ − b). So the refresh makes (p = L⁻ᵀb, c' = c_in − T1ᵀh, h) in one chunk
+    pass as _loop_kernel's does (L⁻¹Āᵀ's chunks loaded as their k and mi column blocks), and x̃ takes
+    one pass with λ; nothing projected is ever written. Outputs also λ (the equality rows' y) and a
+    stats row [S_ee not numerically positive definite]. The rest is _loop_kernel's (its docstring)."""
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    rows = lambda shape, kk, r0=0: jax.lax.broadcasted_iota(jnp.int32, shape, 0) + r0 < kk   # noqa: E731
+    ld = lambda ref, kk, other=0.0: plt.load(ref, mask=rows(ref.shape, kk), other=other)      # noqa: E731
+    KT, MT = b_ref.shape[-1], z_ref.shape[-1]
+    wS, wB, wX = widths
+
+    qs = ld(qs_ref, n)
+    z, y = ld(z_ref, mi), ld(y_ref, mi)
+    rho_vec, ls, us = ld(rv_ref, mi, 1.0), ld(l_ref, mi, -big), ld(u_ref, mi, big)
+    beq = ld(b_ref, k)
+    sig = jnp.max(sig_ref[...])          # the wrapper broadcasts the per-QP σ over the row
+    # S_ee's Cholesky-inverse, T1 and S' (IEEE float32 in registers, once)
+    See = _get(S_ref, 0, 0, k, k, KT, KT)
+    eye = jax.lax.broadcasted_iota(jnp.int32, (KT, KT), 0) == jax.lax.broadcasted_iota(jnp.int32, (KT, KT), 1)
+    dmax = jnp.max(jnp.abs(jnp.sum(jnp.where(eye, See, 0.0), axis=1)))
+    Xe = _leaf_inv_chol(See, k, dmax * float(jnp.finfo(jnp.float32).eps))   # as admm._eliminate's shift
+    d2 = jnp.max(jnp.square(jnp.sum(jnp.where(eye, Xe, 0.0), axis=1)))        # admm._eq_pivot_bad
+    bad = (_allf(_fin(Xe)) < 0.5) | (d2 * dmax * (EQ_PIVOT_MIN * float(jnp.finfo(jnp.float32).eps)) > 1.0)
+    Xe = jnp.where(bad, 0.0, Xe)
+    T1 = _dot(Xe, _get(S_ref, 0, k, k, min(mi, wS - k), KT, MT))
+    mv, mtv = _kmv, _kmtv
+
+    C = _REFRESH_ROWS
+    n_chunks = -(-n // C) + jax.lax.shift_right_logical(pl.program_id(0), 30)   # see _loop_kernel
+    zeros_N, zeros_M, zeros_K = qs - qs, rho_vec - rho_vec, beq - beq
+
+    def chunk(ref, kk, c0=0, nc=None, width=None, C=C):
+        """Rows kk·C .. kk·C + C − 1 of a matrix block, its columns c0 .. c0 + nc − 1 in a (C, width)
+        tile (width: the block's), zero past them and past the array's width."""
+        w = (wX if ref is X_ref else wB) - c0
+        nc = w if nc is None else min(nc, w)
+        tile = (C, ref.shape[-1] if width is None else width)
+        cmask = jax.lax.broadcasted_iota(jnp.int32, tile, 1) < nc
+        return plt.load(ref.at[pl.ds(kk * C, C), pl.ds(c0, tile[1])], mask=rows(tile, n, kk * C) & cmask,
+                        other=0.0)
+
+    # S' = Bt'ᵀBt' with Bt' = Bt_in − Bt_e G, G = X_eᵀT1 = S_ee⁻¹S_ei (admm._eliminate's form), by
+    # 16-row chunks (Triton's dots need 16): S_ii − T1ᵀT1 is the same matrix, but it cancels
+    # (cond(S_ee) ~1e4 on the controller's QPs); in XLA's elimination it gave a 1.5× larger median
+    # error on 128 controller QPs (docs/bench/cpu-s39/schur_screen_*.txt), and in this kernel
+    # errors several times XLA's form's on some of the GPU program's QPs (session 39)
+    G = _dot_t(Xe, T1)
+    C16 = 16
+
+    def gram(kk, acc):
+        D = chunk(Bt_ref, kk, k, mi, MT, C=C16) - _dot(chunk(Bt_ref, kk, 0, k, KT, C=C16), G)
+        return acc + _dot_t(D, D)
+    n16 = -(-n // C16) + jax.lax.shift_right_logical(pl.program_id(0), 30)
+    S = jax.lax.fori_loop(0, n16, gram, jnp.zeros((MT, MT), jnp.float32))
+
+    def with_b(r):
+        """(p, c', h) from b = L⁻¹ r: b_k = X_k r, p = Σ X_kᵀ b_k, c = −Σ Bt_kᵀ b_k by column block."""
+        def body(kk, acc):
+            p, ce, ci = acc
+            Xk = chunk(X_ref, kk)
+            bk = mv(Xk, r)
+            return (p + mtv(Xk, bk), ce - mtv(chunk(Bt_ref, kk, 0, k, KT), bk),
+                    ci - mtv(chunk(Bt_ref, kk, k, mi, MT), bk))
+        p, ce, ci = jax.lax.fori_loop(0, n_chunks, body, (zeros_N, zeros_K, zeros_M))
+        h = mv(Xe, ce - beq)
+        return (p, h), ci - mtv(T1, h)
+
+    def x_of(z, y, ph):                  # x̃ = L⁻ᵀ(L⁻¹Ā_inᵀ w − L⁻¹Ēᵀ λ − b), and λ
+        p, h = ph
+        w = rho_vec * z - y
+        lam = mtv(Xe, mv(T1, w) + h)
+        x = jax.lax.fori_loop(
+            0, n_chunks, lambda kk, a: a + mtv(chunk(X_ref, kk), mv(chunk(Bt_ref, kk, k, mi, MT), w)
+                                               - mv(chunk(Bt_ref, kk, 0, k, KT), lam)), zeros_N) - p
+        return x, lam
+
+    def refresh(carry):
+        z, y, yp, ph, _ = carry
+        ph, c = with_b(qs - sig * x_of(z, y, ph)[0])
+        return z, y, yp, ph, c
+
+    ph, c = with_b(qs - sig * ld(xc_ref, n))
+    z, y, y_prev, ph, _ = _schedule(_runner(S, rho_vec, ls, us, alpha, sym), refresh, (z, y, y, ph, c),
+                                   iters, prox_every)
+    for ref, v in ((zo_ref, z), (yo_ref, y), (ypo_ref, y_prev)):
+        plt.store(ref, v, mask=rows(ref.shape, mi))
+    x, lam = x_of(z, y, ph)
+    plt.store(xo_ref, x, mask=rows(xo_ref.shape, n))
+    plt.store(lo_ref, lam, mask=rows(lo_ref.shape, k))
+    iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
+    st_ref[...] = jnp.where(iS == 0, bad.astype(jnp.float32), 0.0)
+
+
+def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret=None, narrow=False, eq=None):
     """`settings.iters` ADMM iterations (with the proximal refresh every `prox_every`, no ρ
     updates) on flat float32 batches of admm._factor's products: S (B,m,m) or (B,M,M), Bt = L⁻¹Aᵀ
     (B,n,m) or (B,n,M) (zero past m: a scale kernel's pad_rows, then there is nothing to pad),
@@ -573,7 +688,13 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
 
     narrow (QPSettings.narrow_cols): S, Bt and Linv go in as they are, their widths between m (or n)
     and the tile's and multiples of 4 (the factor's kernels write them so); the kernel masks the
-    columns past those widths instead of reading zero columns."""
+    columns past those widths instead of reading zero columns.
+
+    eq (QPSettings.eq_rows): None, or (k, b̄ (B,k)): the first k of S's and Bt's m rows and columns
+    are equalities kept exactly (_loop_kernel_eq); z, y, rho_vec, ls, us are then the other m − k
+    rows' only, and the call returns (z, y, y_prev, x̃, λ (B,k), bad (B,)), λ the equality rows' y."""
+    if eq is not None:
+        return _loop_call_eq(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret, narrow, eq)
     from jax.experimental import pallas as pl
 
     Bn, n = qs.shape
@@ -613,6 +734,51 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
         name="mjx_loco_qp_loop",
         **kw,
     )(*args)
+
+
+def _loop_call_eq(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret, narrow, eq):
+    """loop_call with eq = (k, b̄): _loop_kernel_eq on the factor's full S (B,m,·), Bt (B,n,·), Linv."""
+    from jax.experimental import pallas as pl
+
+    k, beq = eq
+    Bn, n = qs.shape
+    mi = ls.shape[-1]
+    m = k + mi                    # S may have more rows: zero rows up to the tile (scale_call's pad_rows)
+    if not (0 < k and m <= S.shape[-2]):
+        raise ValueError(f"loop_call(eq): k={k} equality rows and {mi} others, S has {S.shape[-2]} rows; need "
+                         f"0 < k and k + {mi} <= {S.shape[-2]}")
+    N, M = padded_sizes(n, m)
+    KT, MT = _pow2(k), _pow2(mi)
+    # the kernel reads the inequality rows' (MT, MT) tile at offset k: the block must hold k + MT
+    # (as M does for the controller's 14 + 32 ≤ 64; past the arrays' widths the loads are masked)
+    SM = max(M, _pow2(k + MT))
+    f32 = jnp.float32
+    big = float(settings.inf_bound)
+    if narrow:
+        mats = (S.astype(f32), Bt.astype(f32), Linv.astype(f32))
+    else:
+        mats = (_pad(S, (S.shape[-2], M)), _pad(Bt, (n, M)), _pad(Linv, (n, N)))
+    widths = tuple(a.shape[-1] for a in mats)
+    args = (mats
+            + tuple(a.astype(f32) for a in (qs, xc, z, y, rho_vec, ls, us))
+            + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)), beq.astype(f32)))
+    interpret, vec, mat, kw = _program_specs(settings.pallas_warps, interpret)
+    kernel = functools.partial(_loop_kernel_eq, n=n, k=k, mi=mi, big=big, iters=int(settings.iters),
+                               prox_every=int(settings.prox_every), alpha=float(settings.alpha),
+                               sym=settings.matvec == "symmetric", widths=widths)
+    sd = lambda *s: jax.ShapeDtypeStruct((Bn,) + s, f32)      # noqa: E731
+    zo, yo, ypo, xo, lam, st = pl.pallas_call(
+        kernel,
+        out_shape=(sd(mi), sd(mi), sd(mi), sd(n), sd(k), sd(_NSTAT)),
+        grid=(Bn,),
+        in_specs=[mat(SM, SM), mat(N, SM), mat(N, N), vec(N), vec(N), vec(MT), vec(MT), vec(MT), vec(MT), vec(MT),
+                  vec(_NSTAT), vec(KT)],
+        out_specs=(vec(MT), vec(MT), vec(MT), vec(N), vec(KT), vec(_NSTAT)),
+        interpret=interpret,
+        name="mjx_loco_qp_loop_eq",
+        **kw,
+    )(*args)
+    return zo, yo, ypo, xo, lam, st[:, 0] > 0.5
 
 
 # ------------------------------------------------------------------------------------------
@@ -692,7 +858,7 @@ def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=No
     sig = 0.0
     if rho_rows is not None:
         # admm._solve_flat's ls, us, is_free, is_eq and admm._rho_vector, op for op (same rounding)
-        rho_eq, rho_min, big, tol = rho_rows
+        rho_eq, rho_min, big, tol, zero_rows = rho_rows
         l = plt.load(l_ref, mask=iM < m, other=-big)
         u = plt.load(u_ref, mask=iM < m, other=big)
         lo_inf, hi_inf = l <= -big, u >= big
@@ -702,6 +868,8 @@ def _scale_kernel(*refs, n, m, iters, has_start, p_symmetric, m_out, rho_rows=No
         is_eq = (us - ls < tol) & ~is_free
         rho = jnp.max(r_ref[...])                      # the wrapper broadcasts ρ over the row
         rv = jnp.where(is_free, rho_min, jnp.where(is_eq, rho_eq * rho, rho))
+        if zero_rows:    # QPSettings.eq_rows: those rows stay out of K
+            rv = jnp.where(iM < zero_rows, 0.0, rv)
         if k_out is None:
             plt.store(Ar_ref, As * rv[:, None], mask=_mask2(m_out, n, M, N))
         else:
@@ -725,9 +893,10 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=Fals
     come out unpadded: each program's block is the power-of-2 tile, its rows and columns past the
     true n, m masked. `interpret` None: compiled on a GPU, Pallas' interpreter elsewhere.
     pad_rows: Ā comes out (B, M, n), its rows past m zero (M: the loop kernel's tile height).
-    rho_rows: None, or (l, u, ρ (B,), ρ_eq scale, ρ_min, inf_bound, RHO_TOL) with l, u (B, m) as
+    rho_rows: None, or (l, u, ρ (B,), ρ_eq scale, ρ_min, inf_bound, RHO_TOL[, k]) with l, u (B, m) as
     admm._solve_flat has sanitised and clipped them: then ρ∘Ā (shaped as Ā) is returned last, for
-    K's gemm (admm._k_matrix), with ρ per row as admm._rho_vector makes it.
+    K's gemm (admm._k_matrix), with ρ per row as admm._rho_vector makes it (0 on the first k rows:
+    QPSettings.eq_rows).
     k_out: None, or (precision, σ, max_cond) with rho_rows (QPSettings.factor_k_in_scale): then the
     kernel makes admm._k_matrix's K0 = P̄ + Āᵀdiag(ρ)Ā, σ and dK itself (as k_call, with `precision`'s
     dots) and returns (K0, q̄, Ā, D, E, c, finite, σ, dK): K0 in P̄'s place, P̄ and ρ∘Ā not written."""
@@ -747,8 +916,8 @@ def scale_call(P, q, A, start, iters, p_symmetric, interpret=None, pad_rows=Fals
     rows_out = M if pad_rows else m
     consts, extra_in, extra_specs, extra_out, extra_ospec = None, (), [], (), ()
     if rho_rows is not None:
-        l, u, rho, rho_eq, rho_min, big, tol = rho_rows
-        consts = (float(rho_eq), float(rho_min), float(big), float(tol))
+        l, u, rho, rho_eq, rho_min, big, tol, *zr = rho_rows
+        consts = (float(rho_eq), float(rho_min), float(big), float(tol), int(zr[0]) if zr else 0)
         extra_in = (l.astype(f32), u.astype(f32), jnp.broadcast_to(rho.astype(f32)[:, None], (Bn, _NSTAT)))
         extra_specs = [vec(M), vec(M), vec(_NSTAT)]
         if k_out is None:
@@ -1334,3 +1503,4 @@ def gram_call(L, A, precision="ieee", interpret=None, cols=None, warps=None):
         name="mjx_loco_qp_gram",
         **kw,
     )(L.astype(f32), A.astype(f32))
+
