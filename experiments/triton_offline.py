@@ -243,11 +243,11 @@ def _specs(kernels, n, m, B=256, loads=(), matvec="symmetric", fused_from=None):
     # (fused._loop_kernel_eq), at the controller's narrow widths
     if "loop_eq" in kernels:
         k_eq, w4 = 14, (lambda k: -(-k // 4) * 4)
-        fn = lambda S, Bt, L, q, xc, z, y, rv, lo, hi, sig, b: fused.loop_call(  # noqa: E731
-            S, Bt, L, q, xc, z, y, rv, lo, hi, sig[:, 0], st, interpret=False, narrow=True, eq=(k_eq, b))
+        fn = lambda S, Bt, L, q, xc, z, y, rv, lo, hi, sig, b, A: fused.loop_call(  # noqa: E731
+            S, Bt, L, q, xc, z, y, rv, lo, hi, sig[:, 0], st, interpret=False, narrow=True, eq=(k_eq, b, A))
         vec_i = (B, m - k_eq)
         out["loop_eq"] = (fn, [(B, m, w4(m)), (B, n, w4(m)), (B, n, w4(n)), vec_n, vec_n, vec_i, vec_i, vec_i, vec_i,
-                               vec_i, (B, 1), (B, k_eq)], st.pallas_warps, ("loop_eq",))
+                               vec_i, (B, 1), (B, k_eq), (B, m, n)], st.pallas_warps, ("loop_eq",))
     # the top level of the blocked Cholesky-inverse (admm._factor with QPSettings.factor_top="pallas"):
     # kernel A (L21 and the Schur complement), kernel B (X21, the check, the fallback, L⁻¹ and its
     # copy padded to the loop kernel's tile)

@@ -109,9 +109,10 @@ def test_more_accurate_than_the_full_solve_on_the_controllers_qps():
 
     The two eq_rows forms order the elimination's products differently, and in float32 its rounding
     is ε·cond(S_ee)·‖x‖ (cond ~1e4 here): they differ by ~1e-3 of ‖x‖ from the first iteration on
-    (eq_rows=0's loop kernel matches XLA's to 1e-6), and the equality rows are met to ~1e-3 of
-    ‖b‖, not the full solve's 1e-6 (session 39, 48 QPs: median 2.8e-3 kernel, 2.1e-3 XLA, max
-    7.4e-2 kernel, 2.8e-3 XLA). So the kernel is held to XLA's form in the median."""
+    (eq_rows=0's loop kernel matches XLA's to 1e-6), so the kernel is held to XLA's form in the
+    median. Both end with one step of iterative refinement on Ēx = b̄, without which the equality
+    rows were met to ~2e-3 (session 39, 48 QPs: docs/bench/cpu-s39/screen_k_48_single*.txt; with it
+    median 6e-6 kernel, 3e-6 XLA, as the full solve's 3e-6)."""
     from mjx_loco.control.tsid import controller_qp_settings
     arrs, warm, r = _single_stance_ms(16)
     st = dataclasses.replace(controller_qp_settings(), scale="pallas", residuals="pallas", loop="pallas",
@@ -124,7 +125,7 @@ def test_more_accurate_than_the_full_solve_on_the_controllers_qps():
         e[name] = (np.median(_rel(sol.x, r.x)), np.median(_eq_res(arrs, sol.x, 14)))
     assert e["kernel"][0] < 0.2 * e["full"][0] and e["xla"][0] < 0.2 * e["full"][0], e
     assert e["kernel"][0] < 2 * e["xla"][0] + 1e-4, e
-    assert e["kernel"][1] < 1e-2 and e["xla"][1] < 1e-2, e
+    assert e["kernel"][1] < 1e-4 and e["xla"][1] < 1e-4, e
 
 
 def test_loop_kernel_flags_and_jaxpr():
@@ -178,7 +179,8 @@ def test_settings_errors():
     with pytest.raises(ValueError, match="k=14 equality rows and 40 others, S has 42 rows"):
         z = jnp.zeros((1, 40))
         fused.loop_call(jnp.zeros((1, 42, 42)), jnp.zeros((1, 38, 42)), jnp.zeros((1, 38, 38)), jnp.zeros((1, 38)),
-                        jnp.zeros((1, 38)), z, z, z, z, z, jnp.ones(1), QPSettings.warm(50), eq=(14, jnp.zeros((1, 14))))
+                        jnp.zeros((1, 38)), z, z, z, z, z, jnp.ones(1), QPSettings.warm(50),
+                        eq=(14, jnp.zeros((1, 14)), jnp.zeros((1, 42, 38))))
 
 
 @pytest.mark.parametrize("n,m", [(38, 42), (50, 58)])
@@ -188,12 +190,12 @@ def test_loop_kernel_lowers_to_triton(n, m, lower_triton):
     st = QPSettings.warm(50, loop="pallas", matvec="symmetric")
     k = 14
 
-    def one(S, Bt, Li, qs, xc, z, y, rv, ls, us, sig, b):
+    def one(S, Bt, Li, qs, xc, z, y, rv, ls, us, sig, b, A):
         out = fused.loop_call(S[None], Bt[None], Li[None], qs[None], xc[None], z[None], y[None], rv[None],
-                              ls[None], us[None], sig[None], st, interpret=False, eq=(k, b[None]))
+                              ls[None], us[None], sig[None], st, interpret=False, eq=(k, b[None], A[None]))
         return [o[0] for o in out]
 
     B, mi = 3, m - k
     shapes = [(B, m, m), (B, n, m), (B, n, n), (B, n), (B, n), (B, mi), (B, mi), (B, mi), (B, mi), (B, mi), (B,),
-              (B, k)]
+              (B, k), (B, m, n)]
     assert lower_triton(one, shapes) == [True]

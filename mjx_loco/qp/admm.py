@@ -262,11 +262,16 @@ class QPSettings:
     # Why (sessions 38-39, CPU): on 128 closed-chain single-stance controller QPs with bench.qp's
     # warm protocol (experiments/eq_elim.py --prescale 10), the median error against OSQP at 50
     # iterations fell from 6.7e-3 to 2.2e-4 (p99 6.2e-2 to 4.2e-2).
-    # Costs: in float32 the elimination's rounding is ε·cond(S_ee)·‖x‖ (cond(S_ee) ~1e4 there), so
-    # the equality rows are met to ~1e-3 of ‖b̄‖ (median 2e-3 on 48 such QPs, max 7e-2 with the
-    # loop kernel), where the full solve's ρ_eq meets them to ~1e-6. Needs the warm setting (no ρ
-    # update within the iterations, no polishing); rows dependent at float32's precision (pivot
-    # of S_ee < fused.EQ_PIVOT_MIN·ε·max diag) give a finite solve flagged FLAG_FACTOR_FAILED.
+    # Costs: in float32 the elimination's rounding is ε·cond(S_ee)·‖x‖ (cond(S_ee) ~1e4 there). One
+    # step of iterative refinement on Ēx = b̄ at the end meets the equality rows to ~1e-5 (median
+    # 3e-6 / 6e-6 on 48 such QPs, XLA / loop kernel; ~2e-3 without it), but the x it moves is off
+    # the inequality rows' z by as much: in closed loop (CPU, 8 envs × 20 policy steps,
+    # docs/bench/cpu-s39/bench_env_8x20_*.txt) the per-step mean primal residual had a median of
+    # 1.6e-3 against the full solve's 2.9e-6, and 0.188 of the steps kept it ≤ 1e-3 against 0.881.
+    # So it fails the controller's closed-loop residual target and nothing sets it. Needs the warm
+    # setting (no ρ update within the iterations, no polishing); rows dependent at float32's
+    # precision (pivot of S_ee < fused.EQ_PIVOT_MIN·ε·max diag) give a finite solve flagged
+    # FLAG_FACTOR_FAILED.
     eq_rows: int = 0
     # "xla": the solver below, as XLA ops. "pallas": the whole solve as one fused kernel per QP
     # (qp/fused.py; warm setting and float32 only; interpreted off the GPU). "auto": pallas on a
@@ -819,6 +824,8 @@ class _Elim(struct.PyTreeNode):
     T2: jax.Array     # (B, k, n)  Q_eᵀ L⁻¹
     Xe: jax.Array     # (B, k, k)  chol(Ē K⁻¹ Ēᵀ)⁻¹
     c0: jax.Array     # (B, k)     X_e b̄
+    L0: jax.Array     # (B, n, n)  L⁻¹ of K (not projected): the refinement's K⁻¹Ēᵀ
+    Bte: jax.Array    # (B, n, k)  L⁻¹Ēᵀ
 
 
 def _eliminate(F: _Factor, k, m, beq, products="einsum"):
@@ -862,7 +869,7 @@ def _eliminate(F: _Factor, k, m, beq, products="einsum"):
     xp = _mtv(Linv, _mv(Qe, c0))
     s = _mtv(T1, c0)
     return (F.replace(S=S2, Bt=Bt2, Linv=L2, Lp=None, bad=F.bad | bad),
-            _Elim(xp=xp, s=s, T1=T1, T2=T2, Xe=Xe, c0=c0), bad)
+            _Elim(xp=xp, s=s, T1=T1, T2=T2, Xe=Xe, c0=c0, L0=Linv, Bte=Bte), bad)
 
 
 def _set_q(F: _Factor, q, xc):
@@ -952,7 +959,7 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
         beq = ls[:, :ke]
         zi, yi, ypi, xs, lam, ebad = fused.loop_call(
             F.S, F.Bt, F.Linv if F.Lp is None else F.Lp, qs, xc, z[:, ke:], y[:, ke:], rho_vec[:, ke:], ls[:, ke:],
-            us[:, ke:], F.sig, settings, narrow=narrow, eq=(ke, beq))
+            us[:, ke:], F.sig, settings, narrow=narrow, eq=(ke, beq, As))
         return xs, cat(beq, zi), cat(lam, yi), cat(lam, ypi), rho, fbad | ebad
     if ke:
         # QPSettings.eq_rows on XLA's loop: iterate on the inequality rows only, in the coordinates
@@ -978,6 +985,12 @@ def _factor_and_iterate(Ps, qs, As, ls, us, xc, z, y, y_prev, rho, rho_vec, is_e
         xs, z = xs + ex.xp, z + ex.s
         w = rho_vec * z - y
         lam = _mtv(ex.Xe, _mv(ex.T1, w) - _mv(ex.T2, q_bar - F.sig[:, None] * xs) - ex.c0)
+        # one step of iterative refinement on Ēx = b̄: the elimination's float32 rounding
+        # (ε·cond(S_ee)·‖x‖) leaves |Ēx − b̄| ~1e-3; x += K⁻¹ĒᵀS_ee⁻¹r, λ −= S_ee⁻¹r, r = b̄ − Ēx
+        r = beq - _mv(As[:, :ke], xs)
+        t = _mtv(ex.Xe, _mv(ex.Xe, r))
+        xs = xs + _mtv(ex.L0, _mv(ex.Bte, t))
+        lam = lam - t
         return xs, cat(beq, z), cat(lam, y), cat(lam, y_prev)
 
     def refresh(is_rho, F, z, y, rho, rho_vec, fbad):

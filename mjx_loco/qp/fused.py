@@ -559,8 +559,8 @@ def _loop_kernel(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_r
 
 
 def _loop_kernel_eq(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, l_ref, u_ref, sig_ref, b_ref,
-                    zo_ref, yo_ref, ypo_ref, xo_ref, lo_ref, st_ref, *, n, k, mi, big, iters, prox_every, alpha, sym,
-                    widths):
+                    a_ref, zo_ref, yo_ref, ypo_ref, xo_ref, lo_ref, st_ref, *, n, k, mi, big, iters, prox_every,
+                    alpha, sym, widths):
     """The loop kernel with the first k rows kept exactly in every x-update (QPSettings.eq_rows): the
     iterations run on the other mi rows, with S' = Bt'ᵀBt' (Bt' = Bt_in − Bt_e X_eᵀT1, T1 = X_e S_ei,
     X_e = chol(S_ee)⁻¹), from the factor's full S, L⁻¹Āᵀ and L⁻¹ (admm._eliminate's algebra, made
@@ -571,8 +571,11 @@ def _loop_kernel_eq(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, 
     rows (b = L⁻¹(q − σx_c), c_e its first k entries). Then z̃ = S' w + c_in − T1ᵀh on the mi rows, and
     x̃ = L⁻ᵀ(L⁻¹Ā_inᵀw − L⁻¹Ēᵀλ − b). So the refresh makes (p = L⁻ᵀb, c' = c_in − T1ᵀh, h) in one chunk
     pass as _loop_kernel's does (L⁻¹Āᵀ's chunks loaded as their k and mi column blocks), and x̃ takes
-    one pass with λ; nothing projected is ever written. Outputs also λ (the equality rows' y) and a
-    stats row [S_ee not numerically positive definite]. The rest is _loop_kernel's (its docstring)."""
+    one pass with λ; nothing projected is ever written. The final x̃ gets one step of iterative
+    refinement on Ēx = b̄ from Ā's first k rows (a_ref): the elimination's float32 rounding,
+    ε·cond(S_ee)·‖x‖, leaves |Ēx̃ − b̄| ~1e-3 without it (admm._factor_and_iterate's restore does the
+    same on XLA's loop). Outputs also λ (the equality rows' y) and a stats row [S_ee not
+    numerically positive definite]. The rest is _loop_kernel's (its docstring)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
@@ -657,6 +660,12 @@ def _loop_kernel_eq(S_ref, Bt_ref, X_ref, qs_ref, xc_ref, z_ref, y_ref, rv_ref, 
     for ref, v in ((zo_ref, z), (yo_ref, y), (ypo_ref, y_prev)):
         plt.store(ref, v, mask=rows(ref.shape, mi))
     x, lam = x_of(z, y, ph)
+    # refinement: r = b̄ − Ēx̃, t = S_ee⁻¹r, x̃ += K⁻¹Ēᵀt = L⁻ᵀ(L⁻¹Ēᵀ)t, λ −= t
+    NT = xo_ref.shape[-1]
+    t = mtv(Xe, mv(Xe, beq - mv(_get(a_ref, 0, 0, k, n, KT, NT), x)))
+    x = x + jax.lax.fori_loop(
+        0, n_chunks, lambda kk, a: a + mtv(chunk(X_ref, kk), mv(chunk(Bt_ref, kk, 0, k, KT), t)), zeros_N)
+    lam = lam - t
     plt.store(xo_ref, x, mask=rows(xo_ref.shape, n))
     plt.store(lo_ref, lam, mask=rows(lo_ref.shape, k))
     iS = jax.lax.broadcasted_iota(jnp.int32, st_ref.shape, 0)
@@ -690,9 +699,10 @@ def loop_call(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpr
     and the tile's and multiples of 4 (the factor's kernels write them so); the kernel masks the
     columns past those widths instead of reading zero columns.
 
-    eq (QPSettings.eq_rows): None, or (k, b̄ (B,k)): the first k of S's and Bt's m rows and columns
-    are equalities kept exactly (_loop_kernel_eq); z, y, rho_vec, ls, us are then the other m − k
-    rows' only, and the call returns (z, y, y_prev, x̃, λ (B,k), bad (B,)), λ the equality rows' y."""
+    eq (QPSettings.eq_rows): None, or (k, b̄ (B,k), Ā (B,≥k,n)): the first k of S's and Bt's m rows
+    and columns are equalities kept exactly (_loop_kernel_eq; Ā's first k rows, the scaled QP's,
+    for the final refinement); z, y, rho_vec, ls, us are then the other m − k rows' only, and the
+    call returns (z, y, y_prev, x̃, λ (B,k), bad (B,)), λ the equality rows' y."""
     if eq is not None:
         return _loop_call_eq(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, interpret, narrow, eq)
     from jax.experimental import pallas as pl
@@ -740,7 +750,7 @@ def _loop_call_eq(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, int
     """loop_call with eq = (k, b̄): _loop_kernel_eq on the factor's full S (B,m,·), Bt (B,n,·), Linv."""
     from jax.experimental import pallas as pl
 
-    k, beq = eq
+    k, beq, Aeq = eq
     Bn, n = qs.shape
     mi = ls.shape[-1]
     m = k + mi                    # S may have more rows: zero rows up to the tile (scale_call's pad_rows)
@@ -761,7 +771,7 @@ def _loop_call_eq(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, int
     widths = tuple(a.shape[-1] for a in mats)
     args = (mats
             + tuple(a.astype(f32) for a in (qs, xc, z, y, rho_vec, ls, us))
-            + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)), beq.astype(f32)))
+            + (jnp.broadcast_to(sig.astype(f32)[:, None], (Bn, _NSTAT)), beq.astype(f32), Aeq.astype(f32)))
     interpret, vec, mat, kw = _program_specs(settings.pallas_warps, interpret)
     kernel = functools.partial(_loop_kernel_eq, n=n, k=k, mi=mi, big=big, iters=int(settings.iters),
                                prox_every=int(settings.prox_every), alpha=float(settings.alpha),
@@ -772,7 +782,7 @@ def _loop_call_eq(S, Bt, Linv, qs, xc, z, y, rho_vec, ls, us, sig, settings, int
         out_shape=(sd(mi), sd(mi), sd(mi), sd(n), sd(k), sd(_NSTAT)),
         grid=(Bn,),
         in_specs=[mat(SM, SM), mat(N, SM), mat(N, N), vec(N), vec(N), vec(MT), vec(MT), vec(MT), vec(MT), vec(MT),
-                  vec(_NSTAT), vec(KT)],
+                  vec(_NSTAT), vec(KT), mat(_pow2(Aeq.shape[-2]), N)],
         out_specs=(vec(MT), vec(MT), vec(MT), vec(N), vec(KT), vec(_NSTAT)),
         interpret=interpret,
         name="mjx_loco_qp_loop_eq",

@@ -6,6 +6,7 @@
 # Prediction, streamed ms per 16384 QPs vs eq_rows=0 (~2.09): loop kernel 300 +- 30 us (560), scale
 # kernel unchanged (session 38's 356 against 276 us is checked here by tracing both, last): -0.25 +- 0.08 ms.
 # After the first try: the loop kernel makes S' = Bt'ᵀBt' by 16-row chunks (163 registers, 4,600 instructions).
+# Then the final refinement on Ēx = b̄ (168 registers, 20 B spilled, 5,024 instructions). Not run in session 39.
 source experiments/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,driver_version,clocks.sm --format=csv,noheader
 T0=$(date +%s)
