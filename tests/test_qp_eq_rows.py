@@ -23,10 +23,6 @@ from test_qp_fused import _f32, _random_qps
 K = 5                       # _random_qps(…, m=30) puts m // 6 = 5 equality rows first
 
 
-def _rel(x, xr):
-    return np.abs(np.asarray(x) - xr).max(-1) / np.maximum(1.0, np.abs(xr).max(-1))
-
-
 def _eq_res(arrs, x, k=K):
     A, l = np.asarray(arrs[2], np.float64), np.asarray(arrs[3], np.float64)
     return np.abs(np.einsum("bij,bj->bi", A[:, :k], np.asarray(x, np.float64)) - l[:, :k]).max(-1)
@@ -62,12 +58,12 @@ def test_converged_solution_and_duals_are_osqps(random_case):
     ok = np.flatnonzero((np.asarray(full.flags) == 0) & r.solved)
     assert len(ok) >= 3
     np.testing.assert_array_equal(np.asarray(elim.flags)[ok], 0)
-    e_x, f_x = _rel(elim.x, r.x)[ok], _rel(full.x, r.x)[ok]
+    e_x, f_x = ref.rel_err(elim.x, r.x)[ok], ref.rel_err(full.x, r.x)[ok]
     assert (e_x <= 1.5 * f_x + 1e-4).all() and np.median(e_x) < 3e-3, (e_x, f_x)
-    e_y, f_y = _rel(elim.y, r.y)[ok], _rel(full.y, r.y)[ok]
+    e_y, f_y = ref.rel_err(elim.y, r.y)[ok], ref.rel_err(full.y, r.y)[ok]
     assert (e_y <= 2 * f_y + 1e-4).all(), (e_y, f_y)
-    e_ye = _rel(np.asarray(elim.y)[:, :K], r.y[:, :K])[ok]
-    f_ye = _rel(np.asarray(full.y)[:, :K], r.y[:, :K])[ok]
+    e_ye = ref.rel_err(np.asarray(elim.y)[:, :K], r.y[:, :K])[ok]
+    f_ye = ref.rel_err(np.asarray(full.y)[:, :K], r.y[:, :K])[ok]
     assert (e_ye <= 2 * f_ye + 1e-4).all() and np.median(e_ye) < 3e-3, (e_ye, f_ye)
 
 
@@ -82,7 +78,7 @@ def test_warm_start_from_the_solution_stays(random_case):
     cold = solve(*f, QPSettings.warm(10, eq_rows=K))
     ok = np.flatnonzero(np.asarray(sol.flags) == 0)
     assert len(ok) >= 3
-    moved, cold_gap = _rel(again.x, np.asarray(sol.x))[ok], _rel(cold.x, np.asarray(sol.x))[ok]
+    moved, cold_gap = ref.rel_err(again.x, np.asarray(sol.x))[ok], ref.rel_err(cold.x, np.asarray(sol.x))[ok]
     assert moved.max() < 1e-3 and (moved < 1e-2 * cold_gap).all(), (moved, cold_gap)
 
 
@@ -122,7 +118,7 @@ def test_more_accurate_than_the_full_solve_on_the_controllers_qps():
                     ("xla", dataclasses.replace(st, eq_rows=14, loop="xla").validate())):
         sol = solve(*arrs, s, warm=warm)
         assert np.isfinite(np.asarray(sol.x)).all()
-        e[name] = (np.median(_rel(sol.x, r.x)), np.median(_eq_res(arrs, sol.x, 14)))
+        e[name] = (np.median(ref.rel_err(sol.x, r.x)), np.median(_eq_res(arrs, sol.x, 14)))
     assert e["kernel"][0] < 0.2 * e["full"][0] and e["xla"][0] < 0.2 * e["full"][0], e
     assert e["kernel"][0] < 2 * e["xla"][0] + 1e-4, e
     assert e["kernel"][1] < 1e-4 and e["xla"][1] < 1e-4, e
